@@ -1,0 +1,151 @@
+"""Forward-simulation benchmark of the dam break: speed, compile time, CG work, memory.
+
+    python experiments/benchmark.py                 # 2D 64^2, 128^2, 256^2 and 3D 32^3, 64^3
+    python experiments/benchmark.py --sizes 2:64 3:32 --steps 30 --json
+
+Each case runs in its own subprocess so its peak memory (max resident set size) is its own.
+Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
+and `--warmup` steps, particle-steps per second, compile seconds (first call), mean CG
+iterations per projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
+
+
+def run_case(dim: int, resolution: int, steps: int, warmup: int) -> dict:
+    """Benchmark one dam break in this process; returns a row of the table."""
+    import jax
+    import numpy as np
+
+    import jaxflip
+
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution)
+    step = jaxflip.make_step(scene.config)
+    tick = time.perf_counter()
+    state = jax.block_until_ready(step(scene.state, scene.params))
+    compile_s = time.perf_counter() - tick
+    for _ in range(warmup):
+        state = step(state, scene.params)
+    jax.block_until_ready(state)
+    times, iterations, substeps = [], [], []
+    for _ in range(steps):
+        tick = time.perf_counter()
+        state = jax.block_until_ready(step(state, scene.params))
+        times.append(time.perf_counter() - tick)
+        iterations.append(int(state.stats.cg_iterations))
+        substeps.append(int(state.stats.substeps))
+    ms = statistics.median(times) * 1e3
+    n = scene.n_particles
+    return {
+        "dim": dim,
+        "grid": "x".join(map(str, scene.config.shape)),
+        "particles": n,
+        "ms_per_step": ms,
+        "particle_steps_per_s": n / (ms * 1e-3),
+        "compile_s": compile_s - ms * 1e-3,
+        "cg_iterations": float(np.mean(iterations)),
+        "substeps": float(np.mean(substeps)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_growth_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024,
+        "alive_after": int(state.n_alive),
+    }
+
+
+def markdown(rows: list[dict], args) -> str:
+    import jax
+
+    head = (
+        "| dim | grid | particles | ms/step (median) | particle-steps/s | compile s "
+        "| CG it./projection | substeps | peak RSS MB |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
+    body = "".join(
+        f"| {r['dim']}D | {r['grid']} | {r['particles']:,} | {r['ms_per_step']:.2f} "
+        f"| {r['particle_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['cg_iterations']:.0f} "
+        f"| {r['substeps']:.1f} | {r['peak_rss_mb']:.0f} |\n"
+        for r in rows
+    )
+    return (
+        "# Forward benchmark: dam break\n\n"
+        f"`python experiments/benchmark.py {' '.join(sys.argv[1:])}`  \n"
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
+        f"{args.steps} timed steps after {args.warmup} warm-up steps, "
+        "default dt and solver settings (Jacobi PCG, tol 1e-6), 2^d particles per cell.\n\n"
+        + head
+        + body
+        + "\nCompile s is the first call minus one step. Peak RSS is the whole process "
+        "(Python, JAX and XLA included), one subprocess per case.\n"
+    )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--sizes", nargs="+", default=list(DEFAULT_SIZES), help="cases as DIM:RESOLUTION"
+    )
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "benchmark.md"))
+    parser.add_argument("--json", action="store_true", help="also print and write JSON")
+    parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: run one case
+    args = parser.parse_args(argv)
+    if args.case:
+        dim, resolution = map(int, args.case.split(":"))
+        print(json.dumps(run_case(dim, resolution, args.steps, args.warmup)))
+        return 0
+    rows = []
+    for size in args.sizes:
+        result = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--case",
+                size,
+                "--steps",
+                str(args.steps),
+                "--warmup",
+                str(args.warmup),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"},
+        )
+        row = json.loads(result.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(
+            f"{row['dim']}D {row['grid']:>10}: {row['particles']:>8,} particles "
+            f"{row['ms_per_step']:8.2f} ms/step {row['particle_steps_per_s']:10.3g} p-steps/s "
+            f"compile {row['compile_s']:5.1f} s  CG {row['cg_iterations']:5.0f}  "
+            f"RSS {row['peak_rss_mb']:6.0f} MB",
+            flush=True,
+        )
+    text = markdown(rows, args)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write(text)
+    if args.json:
+        with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
+            json.dump(rows, f, indent=2)
+        print(json.dumps(rows, indent=2))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,44 @@
+"""Particle advection: the thesis' Gas Linear Combination P += v dt, done more accurately.
+
+The default moves particles through the divergence-free grid velocity with the explicit
+midpoint rule (RK2, Bridson 2015 section 3.1), which keeps them from drifting across
+streamlines the way forward Euler does in rotating flow.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxflip.config import Config
+from jaxflip.transfer import MACVelocity, sample_velocity
+
+
+def advect(
+    x: jnp.ndarray,
+    alive: jnp.ndarray,
+    u: MACVelocity,
+    u_at_x: jnp.ndarray,
+    v_particle: jnp.ndarray,
+    dt,
+    config: Config,
+) -> jnp.ndarray:
+    """Move live particles for one substep.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool.
+      u: projected MAC velocity [m/s]; u_at_x: [N, d] u sampled at x (reused from G2P).
+      v_particle: [N, d] particle velocities after G2P (used by the "particle" scheme).
+      dt: [] substep [s].
+
+    Returns: [N, d] new positions (dead particles unchanged).
+    """
+    with jax.named_scope("advect"):
+        if config.advection == "rk2":
+            midpoint = x + 0.5 * dt * u_at_x
+            x_new = x + dt * sample_velocity(u, midpoint, config)
+        elif config.advection == "euler":
+            x_new = x + dt * u_at_x
+        else:  # "particle"
+            x_new = x + dt * v_particle
+        return jnp.where(alive[:, None], x_new, x)

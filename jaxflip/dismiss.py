@@ -1,0 +1,29 @@
+"""Particle dismissal: the thesis' removepoint wrangle.
+
+Particles that left the domain, move faster than the kill speed, or carry a non-finite value
+are removed by clearing their `alive` flag; the buffer keeps its shape, and a dismissed
+particle stays frozen where it was so it can never feed a NaN into later steps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxflip.config import Config
+
+
+def dismiss(x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """[N] bool: `alive` and still inside the domain, slower than `kill_speed`, finite.
+
+    Args:
+      x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool.
+    """
+    with jax.named_scope("dismiss"):
+        low = jnp.asarray(config.origin, x.dtype)
+        high = low + jnp.asarray(config.domain_size, x.dtype)
+        inside = jnp.all((x >= low) & (x <= high), axis=1)
+        # Compare squared speed: no sqrt, so no NaN gradient at v = 0.
+        slow = jnp.sum(v * v, axis=1) < config.kill_speed**2
+        finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1)
+        return alive & inside & slow & finite

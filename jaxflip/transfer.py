@@ -1,0 +1,97 @@
+"""Particle <-> grid velocity transfers with the (bi/tri)linear hat kernel.
+
+`p2g` is the thesis' Gas Particle to Field: for each velocity component, the particles splat
+`w * v` and `w` onto that component's face lattice and the face velocity is the weighted mean.
+`g2p` is Gas Field to Particle in both its modes, blended (Zhu & Bridson 2005):
+
+    v_p <- beta * (v_p + (u_new - u_old)(x_p)) + (1 - beta) * u_new(x_p),
+
+beta the FLIP ratio (1 = FLIP "add", 0 = PIC "copy").
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jaxflip import grid
+from jaxflip.config import Config
+
+MACVelocity = tuple[jnp.ndarray, ...]
+
+
+def p2g(
+    x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config
+) -> tuple[MACVelocity, tuple[jnp.ndarray, ...]]:
+    """Particles to MAC face velocities.
+
+    Args:
+      x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool (dead weigh 0).
+
+    Returns:
+      u: tuple of d face arrays [m/s] (see `grid`), the hat-weighted mean particle velocity,
+        0 where no particle reaches.
+      valid: tuple of d bool face arrays, True where the particle weight is positive.
+    """
+    with jax.named_scope("p2g"):
+        mass = alive.astype(x.dtype)
+        u, valid = [], []
+        for axis in range(config.dim):
+            lattice = grid.face_shape(config.shape, axis)
+            index, weight = grid.face_stencil(x, config, axis)
+            splat = grid.scatter(
+                jnp.stack([mass * v[:, axis], mass], axis=1), index, weight, math.prod(lattice)
+            )
+            momentum, weight_sum = splat[:, 0], splat[:, 1]
+            has_weight = weight_sum > 0
+            safe_sum = jnp.where(has_weight, weight_sum, 1.0)  # double where: no 0/0 gradient
+            u.append(jnp.where(has_weight, momentum / safe_sum, 0.0).reshape(lattice))
+            valid.append(has_weight.reshape(lattice))
+        return tuple(u), tuple(valid)
+
+
+def sample_velocity(u: MACVelocity, x: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """[N, d] velocity of the MAC field `u` interpolated at positions `x` [m]."""
+    components = []
+    for axis in range(config.dim):
+        index, weight = grid.face_stencil(x, config, axis)
+        components.append(grid.gather(u[axis].reshape(-1), index, weight))
+    return jnp.stack(components, axis=1)
+
+
+def g2p(
+    x: jnp.ndarray,
+    v: jnp.ndarray,
+    alive: jnp.ndarray,
+    u_old: MACVelocity,
+    u_new: MACVelocity,
+    flip_ratio,
+    config: Config,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Grid to particles with the FLIP/PIC blend.
+
+    Args:
+      x, v: [N, d] particle positions [m] and velocities [m/s] (the ones splatted by `p2g`).
+      u_old: MAC velocity before projection; u_new: after projection.
+      flip_ratio: [] beta in [0, 1].
+
+    Returns:
+      v_new: [N, d] blended particle velocities (dead particles unchanged).
+      u_pic: [N, d] the projected grid velocity at the particles, u_new(x_p).
+    """
+    with jax.named_scope("g2p"):
+        pic, change = [], []
+        for axis in range(config.dim):
+            index, weight = grid.face_stencil(x, config, axis)
+            both = jnp.stack(
+                [u_new[axis].reshape(-1), (u_new[axis] - u_old[axis]).reshape(-1)], axis=1
+            )
+            sampled = grid.gather(both, index, weight)
+            pic.append(sampled[:, 0])
+            change.append(sampled[:, 1])
+        u_pic = jnp.stack(pic, axis=1)
+        v_flip = v + jnp.stack(change, axis=1)
+        v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
+        return jnp.where(alive[:, None], v_new, v), u_pic

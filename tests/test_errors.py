@@ -1,0 +1,122 @@
+"""Bad input gets a ValueError naming the argument, its value and the allowed range —
+before anything is traced."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflip
+from jaxflip.config import Config
+from jaxflip.state import make_params
+
+
+def test_unknown_dimension():
+    with pytest.raises(ValueError, match=r"dim must be 2 or 3, got 4"):
+        jaxflip.scenes.dam_break(dim=4)
+    with pytest.raises(ValueError, match=r"dim must be 2 or 3"):
+        Config(dim=1, shape=(8,), dx=0.1, dt=0.01)
+
+
+@pytest.mark.parametrize(
+    "name, kwargs, match",
+    [
+        ("domain_size", {"domain_size": (1.0, -1.0)}, r"domain_size\[1\] must be > 0.0, got -1.0"),
+        ("domain_size", {"domain_size": (0.0, 1.0)}, r"domain_size\[0\] must be > 0.0, got 0.0"),
+        ("column_size", {"column_size": (0.4, 0.0)}, r"column_size\[1\] must be > 0.0, got 0.0"),
+    ],
+)
+def test_non_positive_sizes(name, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jaxflip.scenes.dam_break(dim=2, resolution=16, **kwargs)
+
+
+@pytest.mark.parametrize("field, value", [("dx", 0.0), ("dx", -0.1), ("dt", 0.0)])
+def test_non_positive_dx_or_dt(field, value):
+    kwargs = {"dim": 2, "shape": (8, 8), "dx": 0.1, "dt": 0.01, field: value}
+    with pytest.raises(ValueError, match=rf"{field} must be > 0.0, got {value}"):
+        Config(**kwargs)
+    if field == "dt":
+        with pytest.raises(ValueError, match=r"dt must be > 0.0"):
+            jaxflip.scenes.dam_break(dim=2, resolution=16, dt=value)
+
+
+def test_column_outside_the_domain():
+    with pytest.raises(
+        ValueError,
+        match=r"column_size\[1\]=1.5 is outside the domain.*<= "
+        r"domain_size\[1\]=1.0",
+    ):
+        jaxflip.scenes.dam_break(dim=2, resolution=16, column_size=(0.4, 1.5))
+    with pytest.raises(ValueError, match=r"outside the domain"):
+        jaxflip.scenes.blob(dim=2, resolution=16, centre=(0.05, 0.5), radius=0.1)
+
+
+def test_fewer_than_four_cells_on_an_axis():
+    with pytest.raises(ValueError, match=r"resolution must be >= 4, got 3"):
+        jaxflip.scenes.dam_break(dim=2, resolution=3)
+    with pytest.raises(ValueError, match=r"domain_size\[1\]=0.1 gives 2 cells.*at least 4"):
+        jaxflip.scenes.dam_break(
+            dim=2, resolution=16, domain_size=(1.0, 0.1), column_size=(0.4, 0.1)
+        )
+    with pytest.raises(ValueError, match=r"shape\[2\] must be >= 4, got 2"):
+        Config(dim=3, shape=(8, 8, 2), dx=0.1, dt=0.01)
+
+
+@pytest.mark.parametrize(
+    "name, bad", [("flip_ratio", np.nan), ("velocity_limit", np.inf), ("group_sharpness", -np.inf)]
+)
+def test_nan_or_inf_in_params(name, bad):
+    with pytest.raises(ValueError, match=rf"{name} must be finite"):
+        make_params(2, **{name: bad})
+
+
+def test_nan_in_params_is_caught_before_tracing():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16)
+    step = jaxflip.make_step(scene.config)
+    bad = scene.params.replace(gravity=jnp.asarray([0.0, np.nan]))
+    with pytest.raises(ValueError, match=r"gravity must be finite"):
+        jaxflip.rollout(step, scene.state, bad, n_steps=2)
+    with pytest.raises(ValueError, match=r"gravity must be finite"):
+        step(scene.state, bad)
+    accel = scene.params.replace(group_accel=scene.params.group_accel.at[1, 0].set(np.inf))
+    with pytest.raises(ValueError, match=r"group_accel must be finite"):
+        jaxflip.rollout(step, scene.state, accel, n_steps=2)
+    assert step.trace_count == 0
+
+
+@pytest.mark.parametrize(
+    "name, value, match",
+    [
+        ("flip_ratio", 1.5, r"flip_ratio must be <= 1.0, got"),
+        ("collision_damping", -0.1, r"collision_damping must be >= 0.0, got"),
+        ("velocity_limit", 0.0, r"velocity_limit must be > 0.0, got"),
+    ],
+)
+def test_params_out_of_range(name, value, match):
+    with pytest.raises(ValueError, match=match):
+        make_params(2, **{name: value})
+
+
+def test_params_of_the_wrong_shape():
+    with pytest.raises(ValueError, match=r"group_accel must have shape \[2, 2\], got \[2, 3\]"):
+        make_params(2, group_accel=np.zeros((2, 3)))
+
+
+def test_unknown_scene_option_and_bad_solver_settings():
+    with pytest.raises(ValueError, match=r"unknown option 'flip'"):
+        jaxflip.scenes.dam_break(dim=2, resolution=16, flip=0.5)
+    with pytest.raises(ValueError, match=r"preconditioner must be one of"):
+        jaxflip.scenes.dam_break(dim=2, resolution=16, preconditioner="ilu")
+    with pytest.raises(ValueError, match=r"particles_per_cell must be >= 1, got 0"):
+        jaxflip.scenes.dam_break(dim=2, resolution=16, particles_per_cell=0)
+
+
+def test_rollout_arguments():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16)
+    step = jaxflip.make_step(scene.config)
+    with pytest.raises(ValueError, match=r"n_steps must be >= 1, got 0"):
+        jaxflip.rollout(step, scene.state, scene.params, n_steps=0)
+    with pytest.raises(ValueError, match=r"every must be <= 5, got 10"):
+        jaxflip.rollout(step, scene.state, scene.params, n_steps=5, every=10)
+    with pytest.raises(ValueError, match=r"step must come from jaxflip.make_step"):
+        jaxflip.rollout(lambda s, p: s, scene.state, scene.params, n_steps=5)

@@ -1,0 +1,154 @@
+"""Physics of the whole step: rest, free fall, FLIP vs PIC, substeps, compilation."""
+
+import jax
+import numpy as np
+import pytest
+
+import jaxflip
+from jaxflip.state import FOAM_RED_THRESHOLD
+
+G = 9.81
+
+
+def _speeds(frames):
+    v = np.asarray(frames.v)
+    alive = np.asarray(frames.alive)
+    return np.where(alive, np.sqrt(np.sum(v**2, axis=-1)), 0.0).max(axis=-1)
+
+
+@pytest.mark.parametrize("dim, resolution", [(2, 32), (3, 12)])
+def test_a_tank_at_rest_stays_at_rest(dim, resolution):
+    # A fill height off the cell lattice, so the surface cells are partly full.
+    height = 0.47
+    scene = jaxflip.scenes.tank(dim=dim, resolution=resolution, fill_height=height)
+    step = jaxflip.make_step(scene.config)
+    n_steps = round(2.0 / scene.config.dt)
+    final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps, every=n_steps // 8)
+    assert float(final.t) == pytest.approx(2.0, rel=1e-9)
+    reference = np.sqrt(G * height)
+    assert _speeds(frames).max() < 0.03 * reference
+    assert int(final.n_alive) == scene.n_particles
+    # The liquid stays where it was: mean height unchanged to a fraction of a cell.
+    y0 = float(np.mean(np.asarray(scene.state.x)[:, 1]))
+    assert abs(float(np.mean(np.asarray(final.x)[:, 1])) - y0) < 0.1 * scene.config.dx
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_blob_in_free_fall_accelerates_at_g(dim):
+    centre = (0.5, 0.7, 0.5)[:dim]
+    scene = jaxflip.scenes.blob(
+        dim=dim, resolution=16 if dim == 3 else 32, centre=centre, radius=0.15
+    )
+    step = jaxflip.make_step(scene.config)
+    final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=12, every=3)
+    t = np.asarray(frames.t)
+    vy = np.asarray(frames.v)[:, :, 1].mean(axis=1)
+    np.testing.assert_allclose(vy / (-G * t), 1.0, rtol=0.01)
+    drop = float(np.mean(np.asarray(scene.state.x)[:, 1]) - np.mean(np.asarray(final.x)[:, 1]))
+    # Velocity is updated before position (symplectic Euler): after n steps of dt the blob
+    # has fallen g dt^2 n (n + 1) / 2, i.e. g t^2 / 2 up to the O(dt) factor (1 + 1/n).
+    n, dt = 12, scene.config.dt
+    assert drop == pytest.approx(G * dt**2 * n * (n + 1) / 2, rel=0.01)
+    assert float(np.min(np.asarray(final.x)[:, 1])) > 0.3  # never reached the floor
+
+
+def test_pic_loses_more_energy_than_flip():
+    energies = {}
+    for flip_ratio in (0.0, 0.95):
+        scene = jaxflip.scenes.dam_break(dim=2, resolution=24, flip_ratio=flip_ratio)
+        step = jaxflip.make_step(scene.config)
+        n_steps = round(1.5 / scene.config.dt)
+        _, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps, every=n_steps // 6)
+        v = np.asarray(frames.v)
+        kinetic = 0.5 * np.sum(v**2, axis=-1).mean(axis=-1)
+        potential = G * np.asarray(frames.x)[:, :, 1].mean(axis=-1)
+        start = G * float(np.mean(np.asarray(scene.state.x)[:, 1]))
+        energies[flip_ratio] = (kinetic, (kinetic + potential) / start)
+    pic_ke, pic_e = energies[0.0]
+    flip_ke, flip_e = energies[0.95]
+    assert np.all(pic_e < flip_e)  # PIC has dissipated more mechanical energy at every frame
+    assert flip_e[-1] - pic_e[-1] > 0.05
+    assert pic_ke.mean() < flip_ke.mean()
+
+
+def test_the_step_compiles_once_over_a_long_rollout():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16)
+    step = jaxflip.make_step(scene.config)
+    final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=100, every=10)
+    assert step.trace_count == 1
+    # Direct calls, other parameter values and a second rollout reuse the compiled step.
+    state = scene.state
+    for _ in range(5):
+        state = step(state, scene.params.replace(flip_ratio=scene.params.flip_ratio * 0.5))
+    jaxflip.rollout(step, final, scene.params, n_steps=100, every=10)
+    assert step.trace_count == 1
+    assert frames.x.shape == (10, *scene.state.x.shape)
+    np.testing.assert_allclose(np.asarray(frames.t), scene.config.dt * 10 * np.arange(1, 11))
+
+
+def test_substeps_keep_particles_within_the_cfl_limit():
+    # A fast blob: 6 m/s with dt = 1/60 s crosses ~3 cells per step at 32^2.
+    scene = jaxflip.scenes.blob(
+        dim=2, resolution=32, centre=(0.3, 0.5), radius=0.1, velocity=(6.0, 0.0), dt=1 / 60, cfl=1.0
+    )
+    step = jaxflip.make_step(scene.config)
+    state = step(scene.state, scene.params)
+    assert int(state.stats.substeps) >= 3
+    assert float(state.stats.max_cfl) <= 1.0 + 1e-9
+    assert float(state.t) == pytest.approx(1 / 60)
+
+
+def test_solver_diagnostics_are_recorded():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16, cg_tol=1e-10)
+    step = jaxflip.make_step(scene.config)
+    _, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=20, every=5)
+    stats = frames.stats
+    assert np.all(np.asarray(stats.cg_iterations) > 0)
+    assert np.all(np.asarray(stats.cg_residual) <= 1e-10)
+    speed = _speeds(frames)
+    assert np.all(np.asarray(stats.divergence) < 1e-7 * np.maximum(speed, 1e-3))
+
+
+def test_colours_are_carried_and_foam_sits_on_top():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16, foam_height=0.45)
+    colour = np.asarray(scene.state.colour)
+    foam = colour[:, 0] >= FOAM_RED_THRESHOLD
+    y = np.asarray(scene.state.x)[:, 1]
+    assert foam.any() and (~foam).any()
+    assert y[foam].min() > 0.45 >= y[~foam].max()
+    step = jaxflip.make_step(scene.config)
+    final, _ = jaxflip.rollout(step, scene.state, scene.params, n_steps=10)
+    np.testing.assert_array_equal(np.asarray(final.colour), colour)
+
+
+def test_dismissed_particles_stay_dead_and_frozen():
+    scene = jaxflip.scenes.blob(
+        dim=2, resolution=16, velocity=(0.0, 3.0), kill_speed=2.0, capacity=None
+    )
+    step = jaxflip.make_step(scene.config)
+    state = step(scene.state, scene.params)
+    assert int(state.n_alive) == 0
+    again = step(state, scene.params)
+    np.testing.assert_array_equal(np.asarray(again.x), np.asarray(state.x))
+    assert np.all(np.isfinite(np.asarray(again.x)))
+
+
+def test_float32_is_the_default_outside_x64(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import jaxflip, jax\n"
+        "s = jaxflip.scenes.dam_break(dim=2, resolution=16)\n"
+        "f, _ = jaxflip.rollout(jaxflip.make_step(s.config), s.state, s.params, n_steps=3)\n"
+        "print(s.state.x.dtype, s.params.gravity.dtype, f.x.dtype)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**__import__("os").environ, "JAX_ENABLE_X64": "0"},
+    )
+    assert out.stdout.split() == ["float32", "float32", "float32"]
+    assert jax.numpy.asarray(1.0).dtype == np.float64  # while this process runs in x64
