@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -66,82 +67,106 @@ def strides(shape: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(math.prod(shape[k + 1 :]) for k in range(len(shape)))
 
 
+class Stencil(NamedTuple):
+    """The 2^d lattice nodes around each of N points and their hat-kernel weights.
+
+    Kept as per-corner lists of [N] arrays rather than [N, 2^d] blocks: XLA:CPU fuses the
+    per-corner index arithmetic into each 1D gather, which is an order of magnitude faster
+    than materialising and gathering the stacked block.
+
+    Attributes:
+      base: [N] int32 flat index of the lower corner node (row-major in the lattice).
+      index: 2^d arrays [N] int32, flat index of each corner node.
+      weight: 2^d arrays [N], the corner weights (in [0, 1], summing to one per point).
+      offsets: 2^d Python ints, flat offset of each corner from `base`.
+      n_nodes: number of lattice nodes.
+    """
+
+    base: jnp.ndarray
+    index: tuple
+    weight: tuple
+    offsets: tuple
+    n_nodes: int
+
+
 def hat_stencil(
     x: jnp.ndarray, config: Config, lattice_shape: tuple[int, ...], offset: tuple[float, ...]
-) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Flat node indices and hat-kernel weights of points on a lattice.
+) -> Stencil:
+    """Nodes and hat-kernel weights of points on a lattice.
 
     Args:
       x: [N, d] world positions [m].
       lattice_shape: nodes per axis of the lattice (cell or face shape).
       offset: position of node 0 relative to `config.origin`, in cells.
-
-    Returns:
-      index: [N, 2^d] int32 flat indices into an array of `lattice_shape`.
-      weight: [N, 2^d] weights in [0, 1], summing to one per point.
     """
     dim = config.dim
-    origin = jnp.asarray(config.origin, x.dtype)
-    shift = jnp.asarray(offset, x.dtype)
-    upper = jnp.asarray([n - 1 for n in lattice_shape], x.dtype)
-    s = jnp.clip((x - origin) / config.dx - shift, 0.0, upper)
-    base = jnp.clip(jnp.floor(s), 0.0, upper - 1.0)
-    frac = s - base
-    base = base.astype(jnp.int32)
     stride = strides(lattice_shape)
-    indices, weights = [], []
+    bases, fracs = [], []
+    for k in range(dim):
+        s = jnp.clip(
+            (x[:, k] - config.origin[k]) / config.dx - offset[k], 0.0, lattice_shape[k] - 1.0
+        )
+        b = jnp.clip(jnp.floor(s), 0.0, lattice_shape[k] - 2.0)
+        bases.append(b.astype(jnp.int32))
+        fracs.append(s - b)
+    base = sum(bases[k] * stride[k] for k in range(dim))
+    index, weight, offsets = [], [], []
     for corner in itertools.product((0, 1), repeat=dim):
-        flat = sum((base[:, k] + corner[k]) * stride[k] for k in range(dim))
-        w = math.prod(frac[:, k] if corner[k] else 1.0 - frac[:, k] for k in range(dim))
-        indices.append(flat)
-        weights.append(w)
-    return jnp.stack(indices, axis=1), jnp.stack(weights, axis=1)
+        shift = sum(corner[k] * stride[k] for k in range(dim))
+        offsets.append(shift)
+        index.append(base + shift)
+        weight.append(math.prod(fracs[k] if corner[k] else 1.0 - fracs[k] for k in range(dim)))
+    return Stencil(base, tuple(index), tuple(weight), tuple(offsets), math.prod(lattice_shape))
 
 
-def face_stencil(x: jnp.ndarray, config: Config, axis: int):
+def face_stencil(x: jnp.ndarray, config: Config, axis: int) -> Stencil:
     """`hat_stencil` on the face lattice of velocity component `axis`."""
     return hat_stencil(x, config, face_shape(config.shape, axis), face_offset(config.dim, axis))
 
 
-def cell_stencil(x: jnp.ndarray, config: Config):
+def cell_stencil(x: jnp.ndarray, config: Config) -> Stencil:
     """`hat_stencil` on the cell-centre lattice."""
     return hat_stencil(x, config, config.shape, (CELL_OFFSET,) * config.dim)
 
 
-def gather(flat_field: jnp.ndarray, index: jnp.ndarray, weight: jnp.ndarray) -> jnp.ndarray:
-    """Interpolate a flattened lattice array at points.
+def gather(flat_field: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
+    """Interpolate a flattened lattice array at the stencil's points.
 
     Args:
       flat_field: [M] or [M, C], the lattice array reshaped to one node axis (row-major).
-      index, weight: [N, K] from `hat_stencil`.
 
     Returns: [N] or [N, C].
     """
-    values = flat_field[index]  # [N, K] or [N, K, C]
-    if values.ndim == 3:
-        return jnp.einsum("nk,nkc->nc", weight, values)
-    return jnp.sum(weight * values, axis=1)
+    total = 0.0
+    for index, weight in zip(stencil.index, stencil.weight, strict=True):
+        w = weight if flat_field.ndim == 1 else weight[:, None]
+        total = total + w * flat_field[index]
+    return total
 
 
-def scatter(
-    values: jnp.ndarray, index: jnp.ndarray, weight: jnp.ndarray, n_nodes: int
-) -> jnp.ndarray:
+def scatter(values: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
     """Splat per-point values onto a flattened lattice with the hat weights.
+
+    One row scatter at the lower-corner node carries all 2^d weighted copies; shifting
+    column k by the corner's flat offset and summing puts each where it belongs (the base
+    is clamped so every corner is a real node, so the flat shift is exact). This does N
+    row updates instead of 2^d N scalar ones.
 
     Args:
       values: [N] or [N, C] per-point quantities.
-      index, weight: [N, K] from `hat_stencil`.
-      n_nodes: number of lattice nodes M.
 
-    Returns: [M] or [M, C], the weighted sums sum_p w_pk * values_p.
+    Returns: [M] or [M, C], the sums sum_p w_pk * values_p over the points touching node k.
     """
-    if values.ndim == 1:
-        contrib = weight * values[:, None]
-        out = jnp.zeros((n_nodes,), values.dtype)
-        return out.at[index.reshape(-1)].add(contrib.reshape(-1))
-    contrib = weight[:, :, None] * values[:, None, :]
-    out = jnp.zeros((n_nodes, values.shape[1]), values.dtype)
-    return out.at[index.reshape(-1)].add(contrib.reshape(-1, values.shape[1]))
+    channels = values[:, None] if values.ndim == 1 else values
+    n_channels = channels.shape[1]
+    rows = jnp.concatenate([w[:, None] * channels for w in stencil.weight], axis=1)
+    corners = jnp.zeros((stencil.n_nodes, rows.shape[1]), values.dtype)
+    corners = corners.at[stencil.base].add(rows)
+    total = jnp.zeros((stencil.n_nodes, n_channels), values.dtype)
+    for k, shift in enumerate(stencil.offsets):
+        block = corners[: stencil.n_nodes - shift, k * n_channels : (k + 1) * n_channels]
+        total = total + jnp.pad(block, ((shift, 0), (0, 0)))
+    return total[:, 0] if values.ndim == 1 else total
 
 
 def cell_index(x: jnp.ndarray, config: Config) -> jnp.ndarray:

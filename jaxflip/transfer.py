@@ -11,8 +11,6 @@ beta the FLIP ratio (1 = FLIP "add", 0 = PIC "copy").
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 
@@ -40,10 +38,8 @@ def p2g(
         u, valid = [], []
         for axis in range(config.dim):
             lattice = grid.face_shape(config.shape, axis)
-            index, weight = grid.face_stencil(x, config, axis)
-            splat = grid.scatter(
-                jnp.stack([mass * v[:, axis], mass], axis=1), index, weight, math.prod(lattice)
-            )
+            stencil = grid.face_stencil(x, config, axis)
+            splat = grid.scatter(jnp.stack([mass * v[:, axis], mass], axis=1), stencil)
             momentum, weight_sum = splat[:, 0], splat[:, 1]
             has_weight = weight_sum > 0
             safe_sum = jnp.where(has_weight, weight_sum, 1.0)  # double where: no 0/0 gradient
@@ -56,8 +52,8 @@ def sample_velocity(u: MACVelocity, x: jnp.ndarray, config: Config) -> jnp.ndarr
     """[N, d] velocity of the MAC field `u` interpolated at positions `x` [m]."""
     components = []
     for axis in range(config.dim):
-        index, weight = grid.face_stencil(x, config, axis)
-        components.append(grid.gather(u[axis].reshape(-1), index, weight))
+        stencil = grid.face_stencil(x, config, axis)
+        components.append(grid.gather(u[axis].reshape(-1), stencil))
     return jnp.stack(components, axis=1)
 
 
@@ -84,13 +80,9 @@ def g2p(
     with jax.named_scope("g2p"):
         pic, change = [], []
         for axis in range(config.dim):
-            index, weight = grid.face_stencil(x, config, axis)
-            both = jnp.stack(
-                [u_new[axis].reshape(-1), (u_new[axis] - u_old[axis]).reshape(-1)], axis=1
-            )
-            sampled = grid.gather(both, index, weight)
-            pic.append(sampled[:, 0])
-            change.append(sampled[:, 1])
+            stencil = grid.face_stencil(x, config, axis)
+            pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
+            change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
         u_pic = jnp.stack(pic, axis=1)
         v_flip = v + jnp.stack(change, axis=1)
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
