@@ -73,12 +73,13 @@ class Config:
       dim: spatial dimension, 2 or 3.
       shape: cells per axis, `(nx, ny)` or `(nx, ny, nz)`; at least 4 each. Axis 1 (y) is up.
       dx: cell size [m] (cubic cells).
-      dt: time advanced by one `step` call [s]. The step splits it into `ceil(CFL / cfl)`
-        equal substeps (at most `max_substeps`) when the fastest particle would otherwise cross
-        more than `cfl` cells.
+      dt: time advanced by one `step` call [s], split into equal substeps.
       origin: world position of the lower domain corner [m].
       cfl: largest allowed particle displacement per substep, in cells.
-      max_substeps: cap on the substeps one `step` may take (fixed loop length under jit).
+      substeps: the fewest substeps a step takes.
+      max_substeps: the most substeps a step takes. Above `substeps`, the count adapts so
+        the fastest particle crosses at most `cfl` cells per substep; equal to `substeps`,
+        the schedule is fixed (cheaper to differentiate, CFL reported in `state.stats`).
       cg_tol: relative residual ||r|| / ||b|| at which the pressure CG stops.
       cg_max_iter: iteration cap of the pressure CG.
       preconditioner: "jacobi" (diagonal) or "none".
@@ -100,6 +101,7 @@ class Config:
     dt: float
     origin: tuple[float, ...] | None = None
     cfl: float = 1.0
+    substeps: int = 1
     max_substeps: int = 8
     cg_tol: float = 1e-6
     cg_max_iter: int = 2000
@@ -132,7 +134,12 @@ class Config:
         set_field(self, "dx", check_finite_number("dx", self.dx, low=0.0, low_open=True))
         set_field(self, "dt", check_finite_number("dt", self.dt, low=0.0, low_open=True))
         set_field(self, "cfl", check_finite_number("cfl", self.cfl, low=0.0, low_open=True))
-        set_field(self, "max_substeps", check_int("max_substeps", self.max_substeps, low=1))
+        set_field(self, "substeps", check_int("substeps", self.substeps, low=1, high=64))
+        set_field(
+            self,
+            "max_substeps",
+            check_int("max_substeps", self.max_substeps, low=self.substeps, high=64),
+        )
         set_field(
             self, "cg_tol", check_finite_number("cg_tol", self.cg_tol, low=0.0, low_open=True)
         )

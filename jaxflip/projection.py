@@ -28,9 +28,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxflip.config import Config
 from jaxflip.transfer import MACVelocity
+
+# Name of the solved pressure in checkpointed code: rollouts keep it as a residual so that
+# recomputing a step for its gradient does not redo the CG solve.
+PRESSURE_NAME = "jaxflip_pressure"
 
 
 @jax.tree_util.register_dataclass
@@ -196,7 +201,7 @@ def project(
         system = make_pressure_system(fluid, solid_face)
         b = pressure_rhs(u, system, config.dx)
         p, info = solve_pressure(b, system, config)
-        p = jnp.where(system.fluid, p, 0.0)
+        p = checkpoint_name(jnp.where(system.fluid, p, 0.0), PRESSURE_NAME)
         u_new = tuple(
             c - w * cell_gradient(p, axis) / config.dx
             for axis, (c, w) in enumerate(zip(u, system.face_weight, strict=True))

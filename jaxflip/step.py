@@ -18,15 +18,15 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
 11. dismiss         escaped / too fast / non-finite -> not alive  (removepoint wrangle)
 
 `make_step(config)` binds the static configuration and returns a jitted, pure
-`step(state, params) -> state` that advances `config.dt`. When the fastest particle would
-cross more than `config.cfl` cells in dt, the step takes `n = ceil(...)` equal substeps
-(at most `config.max_substeps`); the substep loop is a fixed-length `lax.scan` with a
-`lax.cond` skip, so it is jit-friendly and reverse-mode differentiable.
+`step(state, params) -> state` that advances `config.dt` in equal substeps. With
+`config.max_substeps > config.substeps` the count adapts: when the fastest particle would
+cross more than `config.cfl` cells, the step takes `n = ceil(...)` substeps (between
+`substeps` and `max_substeps`) in a fixed-length `lax.scan` with a `lax.cond` skip — jit
+friendly and reverse-mode differentiable. With `max_substeps == substeps` the schedule is
+fixed, which is the cheaper choice for gradients (see `rollout`).
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -103,7 +103,7 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     """[] int32 substeps needed so no particle crosses more than `cfl` cells per substep.
 
     Uses the fastest live particle plus what gravity and the group accelerations can add
-    within dt; clamped to [1, max_substeps]. Carries no gradient.
+    within dt; clamped to [substeps, max_substeps]. Carries no gradient.
     """
     v = lax.stop_gradient(state.v)
     speed2 = jnp.max(jnp.where(state.alive, jnp.sum(v * v, axis=1), 0.0))
@@ -112,7 +112,7 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     accel = jnp.linalg.norm(gravity) + jnp.max(jnp.linalg.norm(group_accel, axis=1))
     speed = jnp.sqrt(speed2) + accel * config.dt
     n = jnp.ceil(speed * config.dt / (config.cfl * config.dx))
-    return jnp.clip(n, 1, config.max_substeps).astype(jnp.int32)
+    return jnp.clip(n, config.substeps, config.max_substeps).astype(jnp.int32)
 
 
 def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -> State:
@@ -130,17 +130,25 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
         return (x, v, alive), stats
 
     carry = (state.x, state.v, state.alive)
-    if config.max_substeps == 1:
-        carry, stats = one(carry, jnp.asarray(config.dt, dtype))
+    if config.max_substeps == config.substeps:
+        # Fixed schedule: a plain scan, the cheapest to differentiate.
+        dt = jnp.asarray(config.dt / config.substeps, dtype)
+        carry, per_substep = lax.scan(lambda c, _: one(c, dt), carry, None, length=config.substeps)
+        stats = _worst_of(per_substep)
     else:
+        # Adaptive: n substeps of dt / n, n chosen from the current speed. The loop has the
+        # fixed length max_substeps with the unused iterations skipped by lax.cond; each
+        # substep is a checkpoint unit so that reverse mode only keeps its inputs, and a
+        # skipped iteration costs next to nothing going backward.
         n = substep_count(state, params, config)
         dt = jnp.asarray(config.dt, dtype) / n.astype(dtype)
+        checkpointed = jax.checkpoint(one)
 
         def maybe(carry_and_stats, k):
             carry, worst = carry_and_stats
 
             def run(c):
-                c, s = one(c, dt)
+                c, s = checkpointed(c, dt)
                 return c, _worst(worst, s)
 
             return lax.cond(k < n, run, lambda c: (c, worst), carry), None
@@ -148,7 +156,6 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
         (carry, stats), _ = lax.scan(
             maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
         )
-        stats = dataclasses.replace(stats, substeps=n)
     x, v, alive = carry
     return State(
         x=x,
@@ -158,6 +165,17 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
         t=state.t + jnp.asarray(config.dt, state.t.dtype),
         step_index=state.step_index + 1,
         stats=stats,
+    )
+
+
+def _worst_of(stacked: StepStats) -> StepStats:
+    """Stats of a scan of substeps (leading axis) reduced to the step's: max, count summed."""
+    return StepStats(
+        cg_iterations=jnp.max(stacked.cg_iterations),
+        cg_residual=jnp.max(stacked.cg_residual),
+        divergence=jnp.max(stacked.divergence),
+        max_cfl=jnp.max(stacked.max_cfl),
+        substeps=jnp.sum(stacked.substeps).astype(jnp.int32),
     )
 
 
