@@ -16,9 +16,11 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-PRECONDITIONERS = ("jacobi", "none")
+PRECONDITIONERS = ("jacobi", "multigrid", "none")
+FREE_SURFACES = ("binary", "ghost")
 ADVECTION_SCHEMES = ("rk2", "euler", "particle")
 WALL_RESPONSES = ("reflect", "thesis")
+TRANSFERS = ("flip", "apic")
 MIN_CELLS_PER_AXIS = 4
 
 
@@ -82,8 +84,26 @@ class Config:
         the schedule is fixed (cheaper to differentiate, CFL reported in `state.stats`).
       cg_tol: relative residual ||r|| / ||b|| at which the pressure CG stops.
       cg_max_iter: iteration cap of the pressure CG.
-      preconditioner: "jacobi" (diagonal) or "none".
+      preconditioner: "jacobi" (diagonal), "multigrid" (one V-cycle, MGPCG) or "none".
+      mg_sweeps: damped-Jacobi sweeps before and after each coarse correction (multigrid).
+      free_surface: "binary" (p = 0 at air cell centres) or "ghost" (p = 0 on the particle
+        surface between cell centres, second order; Gibou / Enright ghost fluid).
+      ghost_theta_min: smallest surface fraction theta of the ghost-fluid method (clamp).
+      particle_radius: radius of a particle in the liquid SDF (distance to the closest
+        particle minus the radius), in cells. 0.9 puts every occupied cell's centre inside.
+      surface_smoothing: [1, 2, 1] filter passes over the liquid SDF before it is used.
+      particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default).
+      volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
+        expand back to the nominal density (`surface.volume_correction`).
+      volume_slack: density excess over nominal that is tolerated before correcting.
+      reseed_every: run particle count control (`jaxflip.reseed`) every this many steps;
+        0 turns it off.
+      reseed_min, reseed_max: the band of particles per interior cell kept by reseeding
+        (0 = defaults: half and twice `particles_per_cell`).
+      seed: seeds the random draws inside the step (reseeding).
       extrapolation_layers: face layers into the air filled by velocity extrapolation.
+      transfer: "flip" (the FLIP/PIC blend set by `Params.flip_ratio`) or "apic" (affine
+        particle-in-cell; `flip_ratio` is then unused).
       advection: "rk2" (midpoint rule through the grid velocity), "euler" (forward Euler
         through the grid velocity) or "particle" (the thesis: x += v_p dt with the new
         particle velocity).
@@ -106,7 +126,20 @@ class Config:
     cg_tol: float = 1e-6
     cg_max_iter: int = 2000
     preconditioner: str = "jacobi"
+    mg_sweeps: int = 2
+    free_surface: str = "binary"
+    ghost_theta_min: float = 0.05
+    particle_radius: float = 0.9
+    surface_smoothing: int = 0
+    particles_per_cell: int = 0
+    volume_correction: float = 0.0
+    volume_slack: float = 0.1
+    reseed_every: int = 0
+    reseed_min: int = 0
+    reseed_max: int = 0
+    seed: int = 0
     extrapolation_layers: int = 2
+    transfer: str = "flip"
     advection: str = "rk2"
     wall_response: str = "reflect"
     wall_margin: float = 1e-3
@@ -145,11 +178,56 @@ class Config:
         )
         set_field(self, "cg_max_iter", check_int("cg_max_iter", self.cg_max_iter, low=1))
         check_choice("preconditioner", self.preconditioner, PRECONDITIONERS)
+        set_field(self, "mg_sweeps", check_int("mg_sweeps", self.mg_sweeps, low=1, high=16))
+        check_choice("free_surface", self.free_surface, FREE_SURFACES)
+        set_field(
+            self,
+            "surface_smoothing",
+            check_int("surface_smoothing", self.surface_smoothing, low=0, high=8),
+        )
+        ppc = check_int("particles_per_cell", self.particles_per_cell, low=0, high=512)
+        ppc = ppc or 2**dim
+        set_field(self, "particles_per_cell", ppc)
+        set_field(
+            self,
+            "volume_correction",
+            check_finite_number("volume_correction", self.volume_correction, low=0.0, high=1.0),
+        )
+        set_field(
+            self,
+            "volume_slack",
+            check_finite_number("volume_slack", self.volume_slack, low=0.0, high=10.0),
+        )
+        set_field(self, "reseed_every", check_int("reseed_every", self.reseed_every, low=0))
+        low = check_int("reseed_min", self.reseed_min, low=0) or max(1, (ppc + 1) // 2)
+        high = check_int("reseed_max", self.reseed_max, low=0) or 2 * ppc
+        if not low <= ppc <= high:
+            raise ValueError(
+                f"reseed_min={low} <= particles_per_cell={ppc} <= reseed_max={high} must hold"
+            )
+        set_field(self, "reseed_min", low)
+        set_field(self, "reseed_max", high)
+        set_field(self, "seed", check_int("seed", self.seed))
+        set_field(
+            self,
+            "ghost_theta_min",
+            check_finite_number(
+                "ghost_theta_min", self.ghost_theta_min, low=0.0, low_open=True, high=1.0
+            ),
+        )
+        set_field(
+            self,
+            "particle_radius",
+            check_finite_number(
+                "particle_radius", self.particle_radius, low=0.0, low_open=True, high=4.0
+            ),
+        )
         set_field(
             self,
             "extrapolation_layers",
             check_int("extrapolation_layers", self.extrapolation_layers, low=0),
         )
+        check_choice("transfer", self.transfer, TRANSFERS)
         check_choice("advection", self.advection, ADVECTION_SCHEMES)
         check_choice("wall_response", self.wall_response, WALL_RESPONSES)
         set_field(

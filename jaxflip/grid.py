@@ -80,6 +80,12 @@ class Stencil(NamedTuple):
       weight: 2^d arrays [N], the corner weights (in [0, 1], summing to one per point).
       offsets: 2^d Python ints, flat offset of each corner from `base`.
       n_nodes: number of lattice nodes.
+      corners: 2^d tuples of d bits, which side of the cell each corner is on per axis.
+      frac: d arrays [N], the clamped lattice coordinate minus the lower node, in [0, 1].
+      lower: d arrays [N] int32, the lower node index per axis.
+      coord: d arrays [N], the unclamped lattice coordinate of the point per axis.
+      inside: d arrays [N] bool, the point lies within the lattice span along that axis
+        (else it was clamped and the weights do not change with the position there).
     """
 
     base: jnp.ndarray
@@ -87,6 +93,11 @@ class Stencil(NamedTuple):
     weight: tuple
     offsets: tuple
     n_nodes: int
+    corners: tuple
+    frac: tuple
+    lower: tuple
+    coord: tuple
+    inside: tuple
 
 
 def hat_stencil(
@@ -101,22 +112,35 @@ def hat_stencil(
     """
     dim = config.dim
     stride = strides(lattice_shape)
-    bases, fracs = [], []
+    bases, fracs, coords, insides = [], [], [], []
     for k in range(dim):
-        s = jnp.clip(
-            (x[:, k] - config.origin[k]) / config.dx - offset[k], 0.0, lattice_shape[k] - 1.0
-        )
+        coord = (x[:, k] - config.origin[k]) / config.dx - offset[k]
+        s = jnp.clip(coord, 0.0, lattice_shape[k] - 1.0)
         b = jnp.clip(jnp.floor(s), 0.0, lattice_shape[k] - 2.0)
         bases.append(b.astype(jnp.int32))
         fracs.append(s - b)
+        coords.append(coord)
+        insides.append((coord > 0.0) & (coord < lattice_shape[k] - 1.0))
     base = sum(bases[k] * stride[k] for k in range(dim))
     index, weight, offsets = [], [], []
-    for corner in itertools.product((0, 1), repeat=dim):
+    corners = tuple(itertools.product((0, 1), repeat=dim))
+    for corner in corners:
         shift = sum(corner[k] * stride[k] for k in range(dim))
         offsets.append(shift)
         index.append(base + shift)
         weight.append(math.prod(fracs[k] if corner[k] else 1.0 - fracs[k] for k in range(dim)))
-    return Stencil(base, tuple(index), tuple(weight), tuple(offsets), math.prod(lattice_shape))
+    return Stencil(
+        base,
+        tuple(index),
+        tuple(weight),
+        tuple(offsets),
+        math.prod(lattice_shape),
+        corners,
+        tuple(fracs),
+        tuple(bases),
+        tuple(coords),
+        tuple(insides),
+    )
 
 
 def face_stencil(x: jnp.ndarray, config: Config, axis: int) -> Stencil:
@@ -144,13 +168,42 @@ def gather(flat_field: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
     return total
 
 
+def weight_gradients(stencil: Stencil, dx: float) -> tuple:
+    """Per corner, the [N, d] gradient of its weight with respect to the point [1/m]."""
+    dim = len(stencil.frac)
+    gradients = []
+    for corner in stencil.corners:
+        factors = [stencil.frac[k] if corner[k] else 1.0 - stencil.frac[k] for k in range(dim)]
+        components = []
+        for k in range(dim):
+            others = math.prod(factors[j] for j in range(dim) if j != k)
+            sign = 1.0 if corner[k] else -1.0
+            components.append(jnp.where(stencil.inside[k], sign * others / dx, 0.0))
+        gradients.append(jnp.stack(components, axis=1))
+    return tuple(gradients)
+
+
+def gather_gradient(flat_field: jnp.ndarray, stencil: Stencil, dx: float) -> jnp.ndarray:
+    """[N, d] gradient of the interpolated field at the points [field units / m]."""
+    total = 0.0
+    for index, gradient in zip(stencil.index, weight_gradients(stencil, dx), strict=True):
+        total = total + gradient * flat_field[index][:, None]
+    return total
+
+
+def node_offsets(stencil: Stencil, dx: float) -> tuple:
+    """Per corner, the [N, d] vector from the point to the corner node, x_i - x_p [m]."""
+    dim = len(stencil.frac)
+    return tuple(
+        jnp.stack(
+            [(stencil.lower[k] + corner[k] - stencil.coord[k]) * dx for k in range(dim)], axis=1
+        )
+        for corner in stencil.corners
+    )
+
+
 def scatter(values: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
     """Splat per-point values onto a flattened lattice with the hat weights.
-
-    One row scatter at the lower-corner node carries all 2^d weighted copies; shifting
-    column k by the corner's flat offset and summing puts each where it belongs (the base
-    is clamped so every corner is a real node, so the flat shift is exact). This does N
-    row updates instead of 2^d N scalar ones.
 
     Args:
       values: [N] or [N, C] per-point quantities.
@@ -158,15 +211,27 @@ def scatter(values: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
     Returns: [M] or [M, C], the sums sum_p w_pk * values_p over the points touching node k.
     """
     channels = values[:, None] if values.ndim == 1 else values
-    n_channels = channels.shape[1]
-    rows = jnp.concatenate([w[:, None] * channels for w in stencil.weight], axis=1)
-    corners = jnp.zeros((stencil.n_nodes, rows.shape[1]), values.dtype)
+    total = scatter_corners(tuple(w[:, None] * channels for w in stencil.weight), stencil)
+    return total[:, 0] if values.ndim == 1 else total
+
+
+def scatter_corners(contributions: tuple, stencil: Stencil) -> jnp.ndarray:
+    """Splat a different [N, C] contribution to each corner node; returns [M, C].
+
+    One row scatter at the lower-corner node carries all 2^d contributions; shifting
+    column block k by the corner's flat offset and summing puts each where it belongs (the
+    base is clamped so every corner is a real node, so the flat shift is exact). This does N
+    row updates instead of 2^d N scalar ones.
+    """
+    n_channels = contributions[0].shape[1]
+    rows = jnp.concatenate(contributions, axis=1)
+    corners = jnp.zeros((stencil.n_nodes, rows.shape[1]), rows.dtype)
     corners = corners.at[stencil.base].add(rows)
-    total = jnp.zeros((stencil.n_nodes, n_channels), values.dtype)
+    total = jnp.zeros((stencil.n_nodes, n_channels), rows.dtype)
     for k, shift in enumerate(stencil.offsets):
         block = corners[: stencil.n_nodes - shift, k * n_channels : (k + 1) * n_channels]
         total = total + jnp.pad(block, ((shift, 0), (0, 0)))
-    return total[:, 0] if values.ndim == 1 else total
+    return total
 
 
 def cell_index(x: jnp.ndarray, config: Config) -> jnp.ndarray:

@@ -46,12 +46,18 @@ class PressureSystem:
     Attributes:
       fluid: [*shape] bool, cells where the Poisson equation is solved (FLUID cells that have
         at least one open face).
-      face_weight: tuple of d face arrays, 1 on open faces (flux may cross), 0 on solid faces.
+      air: [*shape] bool, AIR cells (Dirichlet p = 0); cells neither fluid nor air are solid.
+      coefficient: tuple of d face arrays, the face coefficients of A: 0 on solid faces, 1 on
+        open faces, 1/theta on fluid-air faces with the ghost-fluid free surface.
+      gradient_scale: tuple of d face arrays multiplying grad p in the velocity correction
+        (1 on open faces, 1/theta on ghost-fluid surface faces, 0 on solid faces).
       diagonal: [*shape] diagonal of A on fluid cells (1 elsewhere).
     """
 
     fluid: jax.Array
-    face_weight: tuple
+    air: jax.Array
+    coefficient: tuple
+    gradient_scale: tuple
     diagonal: jax.Array
 
 
@@ -79,19 +85,103 @@ def face_divergence(u: MACVelocity) -> jnp.ndarray:
     return sum(jnp.diff(c, axis=axis) for axis, c in enumerate(u))
 
 
-def make_pressure_system(fluid: jnp.ndarray, solid_face: tuple) -> PressureSystem:
-    """Build the operator for fluid cells `fluid` [*shape] bool and `solid_face` masks."""
-    dtype = jnp.result_type(float)
-    face_weight = tuple((~s).astype(dtype) for s in solid_face)
-    open_count = sum(
-        w[tuple(slice(0, -1) if k == axis else slice(None) for k in range(fluid.ndim))]
-        + w[tuple(slice(1, None) if k == axis else slice(None) for k in range(fluid.ndim))]
-        for axis, w in enumerate(face_weight)
+def _face_sum(weights: tuple, ndim: int) -> jnp.ndarray:
+    """[*shape] sum over each cell's 2d faces of a per-face quantity."""
+    return sum(
+        w[tuple(slice(0, -1) if k == axis else slice(None) for k in range(ndim))]
+        + w[tuple(slice(1, None) if k == axis else slice(None) for k in range(ndim))]
+        for axis, w in enumerate(weights)
     )
+
+
+def make_pressure_system(
+    fluid: jnp.ndarray,
+    solid_face: tuple | None = None,
+    *,
+    weights: tuple | None = None,
+    air: jnp.ndarray | None = None,
+    ghost_scale: tuple | None = None,
+) -> PressureSystem:
+    """Build the operator.
+
+    Args:
+      fluid: [*shape] bool fluid cells.
+      solid_face: per-component bool solid face masks (gives 0/1 open-face weights), or
+      weights: per-component open-face weights in [0, 1] directly.
+      air: [*shape] bool air cells (default: non-fluid cells with an open face).
+      ghost_scale: per-component face factors 1/theta for the ghost-fluid surface
+        (default 1: the binary free surface).
+    """
+    dtype = jnp.result_type(float)
+    if weights is None:
+        weights = tuple((~s).astype(dtype) for s in solid_face)
+    open_count = _face_sum(weights, fluid.ndim)
     # A fluid cell walled in on every side has an all-zero row; it takes no part in the solve.
     fluid = fluid & (open_count > 0)
-    diagonal = jnp.where(fluid, open_count, 1.0)
-    return PressureSystem(fluid=fluid, face_weight=face_weight, diagonal=diagonal)
+    air = (~fluid & (open_count > 0)) if air is None else (air & ~fluid)
+    if ghost_scale is None:
+        coefficient = tuple(weights)
+        gradient_scale = tuple((w > 0).astype(dtype) for w in weights)
+    else:
+        coefficient = tuple(w * g for w, g in zip(weights, ghost_scale, strict=True))
+        gradient_scale = tuple(
+            jnp.where(w > 0, g, 0.0) for w, g in zip(weights, ghost_scale, strict=True)
+        )
+    diagonal = jnp.where(fluid, _face_sum(coefficient, fluid.ndim), 1.0)
+    return PressureSystem(
+        fluid=fluid,
+        air=air,
+        coefficient=coefficient,
+        gradient_scale=gradient_scale,
+        diagonal=diagonal,
+    )
+
+
+def ghost_fluid_scale(
+    fluid: jnp.ndarray, air: jnp.ndarray, phi: jnp.ndarray, theta_min: float
+) -> tuple:
+    """Per-component face factors 1/theta of the ghost-fluid free surface (Gibou et al. 2002,
+    Enright et al. 2003).
+
+    On a face between a fluid cell and an air cell the surface p = 0 is placed at the
+    fraction theta = phi_f / (phi_f - phi_a) of the way from the fluid centre (phi_f < 0 <
+    phi_a), clamped to [theta_min, 1]; the flux through the face is then (p_f - 0) / theta.
+    Fluid cells are the cells holding particles, so the level set may disagree with them;
+    the rule stays continuous as particles move: a fluid cell whose centre is already
+    outside the level set (phi_f >= 0) has its surface at the centre (theta_min), and an
+    air cell inside it (phi_a <= 0) has it at the air centre (theta = 1, the binary case).
+    The factor only enlarges the diagonal, so the operator stays symmetric positive
+    definite.
+
+    Args:
+      fluid, air: [*shape] bool; phi: [*shape] liquid signed distance at cell centres [m]
+        (negative inside).
+    """
+    scales = []
+    for axis in range(fluid.ndim):
+
+        def faces(a, fill, axis=axis):
+            pad = [(0, 0)] * a.ndim
+            pad[axis] = (1, 1)
+            padded = jnp.pad(a, pad, constant_values=fill)
+            lo = tuple(slice(0, -1) if k == axis else slice(None) for k in range(a.ndim))
+            hi = tuple(slice(1, None) if k == axis else slice(None) for k in range(a.ndim))
+            return padded[lo], padded[hi]
+
+        fluid_lo, fluid_hi = faces(fluid, False)
+        air_lo, air_hi = faces(air, False)
+        phi_lo, phi_hi = faces(phi, 0.0)
+        fluid_below = fluid_lo & air_hi
+        surface = fluid_below | (air_lo & fluid_hi)
+        phi_f = jnp.where(fluid_below, phi_lo, phi_hi)
+        phi_a = jnp.where(fluid_below, phi_hi, phi_lo)
+        crossing = surface & (phi_f < 0) & (phi_a > 0)
+        gap = jnp.where(crossing, phi_f - phi_a, -1.0)  # double where: no 0/0 elsewhere
+        theta = jnp.where(crossing, phi_f / gap, 1.0)
+        theta = jnp.where(surface & (phi_f >= 0), theta_min, theta)
+        theta = jnp.clip(theta, theta_min, 1.0)
+        scales.append(1.0 / theta)
+    return tuple(scales)
 
 
 def apply_pressure_operator(p: jnp.ndarray, system: PressureSystem) -> jnp.ndarray:
@@ -101,7 +191,7 @@ def apply_pressure_operator(p: jnp.ndarray, system: PressureSystem) -> jnp.ndarr
     """
     q = jnp.where(system.fluid, p, 0.0)
     out = jnp.zeros_like(p)
-    for axis, w in enumerate(system.face_weight):
+    for axis, w in enumerate(system.coefficient):
         flux = w * cell_gradient(q, axis)
         out = out - jnp.diff(flux, axis=axis)
     return jnp.where(system.fluid, out, p)
@@ -168,6 +258,10 @@ def solve_pressure(
 
         def precondition(r):
             return r * inverse_diagonal
+    elif config.preconditioner == "multigrid":
+        from jaxflip import multigrid  # multigrid builds on this module
+
+        precondition = multigrid.make_preconditioner(system, sweeps=config.mg_sweeps)
     else:
 
         def precondition(r):
@@ -184,13 +278,22 @@ def solve_pressure(
 
 
 def project(
-    u: MACVelocity, fluid: jnp.ndarray, solid_face: tuple, config: Config
+    u: MACVelocity,
+    fluid: jnp.ndarray,
+    solid_face: tuple,
+    config: Config,
+    phi: jnp.ndarray | None = None,
+    divergence_target: jnp.ndarray | None = None,
 ) -> tuple[MACVelocity, jnp.ndarray, SolveInfo]:
     """Make `u` divergence-free on the fluid cells.
 
     Args:
       u: MAC velocity [m/s] with solid faces already enforced.
       fluid: [*shape] bool fluid cells; solid_face: per-component solid face masks.
+      phi: [*shape] liquid signed distance [m]; with `config.free_surface == "ghost"` it
+        places the p = 0 surface between cell centres (ghost fluid), else unused.
+      divergence_target: optional [*shape] div u wanted after projection [1/s] (0 when
+        omitted): positive values make crowded cells expand (volume correction).
 
     Returns:
       u_new: projected MAC velocity [m/s] (solid faces unchanged);
@@ -199,16 +302,29 @@ def project(
     """
     with jax.named_scope("project"):
         system = make_pressure_system(fluid, solid_face)
+        if config.free_surface == "ghost":
+            if phi is None:
+                raise ValueError("the ghost-fluid free surface needs the liquid SDF phi")
+            scale = ghost_fluid_scale(system.fluid, system.air, phi, config.ghost_theta_min)
+            system = make_pressure_system(fluid, solid_face, air=system.air, ghost_scale=scale)
         b = pressure_rhs(u, system, config.dx)
+        if divergence_target is not None:
+            b = b + jnp.where(system.fluid, config.dx**2 * divergence_target, 0.0)
         p, info = solve_pressure(b, system, config)
         p = checkpoint_name(jnp.where(system.fluid, p, 0.0), PRESSURE_NAME)
         u_new = tuple(
-            c - w * cell_gradient(p, axis) / config.dx
-            for axis, (c, w) in enumerate(zip(u, system.face_weight, strict=True))
+            c - g * cell_gradient(p, axis) / config.dx
+            for axis, (c, g) in enumerate(zip(u, system.gradient_scale, strict=True))
         )
         return u_new, p, info
 
 
-def max_divergence(u: MACVelocity, fluid: jnp.ndarray) -> jnp.ndarray:
-    """[] max over fluid cells of |div u| * dx [m/s] (0 when there is no fluid)."""
-    return jnp.max(jnp.where(fluid, jnp.abs(face_divergence(u)), 0.0))
+def max_divergence(
+    u: MACVelocity, fluid: jnp.ndarray, target: jnp.ndarray | None = None, dx: float = 1.0
+) -> jnp.ndarray:
+    """[] max over fluid cells of |div u - target| * dx [m/s] (0 when there is no fluid):
+    how far the projection is from the divergence it was asked for (0 by default)."""
+    error = face_divergence(u)
+    if target is not None:
+        error = error - dx * target
+    return jnp.max(jnp.where(fluid, jnp.abs(error), 0.0))

@@ -100,12 +100,13 @@ def _split_options(options: dict, scene: str):
     return config_opts, param_opts
 
 
-def make_state(x, colour, capacity: int | None = None, v=None) -> State:
+def make_state(x, colour, capacity: int | None = None, v=None, apic: bool = False) -> State:
     """A `State` from host particle arrays, padded with dead slots up to `capacity`.
 
     Args:
       x: [N, d] positions [m]; colour: [N, 3]; v: optional [N, d] velocities (default 0).
       capacity: buffer size >= N (default N).
+      apic: allocate [N, d, d] APIC matrices (zeros); else they are [N, 0, 0].
     """
     x = np.asarray(x, np.float64)
     n, dim = x.shape
@@ -118,6 +119,7 @@ def make_state(x, colour, capacity: int | None = None, v=None) -> State:
     return State(
         x=jnp.asarray(np.concatenate([x, np.repeat(filler, pad, axis=0)]), dtype),
         v=jnp.asarray(np.concatenate([v, np.zeros((pad, dim))]), dtype),
+        affine=jnp.zeros((capacity, dim, dim) if apic else (capacity, 0, 0), dtype),
         colour=jnp.asarray(
             np.concatenate([np.asarray(colour, np.float64), np.ones((pad, 3))]), dtype
         ),
@@ -143,7 +145,9 @@ def _build(
     params = make_params(dim, **param_opts)
     if x.shape[0] == 0:
         raise ValueError(f"{name}: the fluid region holds no particles (is it too small?)")
-    state = make_state(x, colour, capacity, v=v)
+    if capacity is None and config.reseed_every:
+        capacity = int(np.ceil(1.25 * x.shape[0]))  # free slots for reseeding to fill
+    state = make_state(x, colour, capacity, v=v, apic=config.transfer == "apic")
     return Scene(name=name, config=config, state=state, params=params, settings=settings)
 
 
@@ -330,6 +334,84 @@ def blob(
     )
 
 
+def standing_wave(
+    dim: int = 2,
+    resolution: int = 64,
+    domain_size=None,
+    depth: float = 0.5,
+    amplitude: float = 0.02,
+    mode: int = 1,
+    *,
+    dt: float | None = None,
+    particles_per_cell: int | None = None,
+    seed: int = 0,
+    capacity: int | None = None,
+    **options,
+) -> Scene:
+    """Water at rest with a cosine surface, y = depth + amplitude cos(k x), k = mode pi / Lx:
+    released, it rocks as a standing wave with omega^2 = g k tanh(k depth) (linear theory).
+
+    Args: as `dam_break`; depth, amplitude [m] (amplitude < depth, the crest inside the
+      domain); mode >= 1 half-wavelengths across x. In 3D the surface is uniform along z.
+    """
+    dim = check_dim(dim)
+    if domain_size is None:
+        domain_size = (1.0,) * dim
+    domain_size = _sizes("domain_size", domain_size, dim)
+    depth = check_finite_number("depth", depth, low=0.0, low_open=True, high=domain_size[1])
+    amplitude = check_finite_number("amplitude", amplitude, low=0.0, high=0.99 * depth)
+    if depth + amplitude > domain_size[1]:
+        raise ValueError(
+            f"depth + amplitude = {depth + amplitude} is outside the domain height {domain_size[1]}"
+        )
+    mode = check_int("mode", mode, low=1)
+    shape, dx = _grid(dim, resolution, domain_size)
+    ppc = seeding.count_per_cell_default(dim) if particles_per_cell is None else particles_per_cell
+    ppc = check_int("particles_per_cell", ppc, low=1, high=512)
+    seed = check_int("seed", seed)
+    k = mode * np.pi / domain_size[0]
+    top = np.asarray(domain_size, np.float64)
+    top[1] = depth + amplitude
+
+    def below_surface(x):
+        return x[:, 1] < depth + amplitude * np.cos(k * x[:, 0])
+
+    x = seeding.seed_region(below_surface, np.zeros(dim), top, dx, ppc, jax.random.PRNGKey(seed))
+    colour = seeding.colour_by_height(x, depth + 2 * amplitude)  # all water
+    settings = dict(
+        dim=dim,
+        resolution=resolution,
+        domain_size=domain_size,
+        depth=depth,
+        amplitude=amplitude,
+        mode=mode,
+        dt=dt,
+        particles_per_cell=ppc,
+        seed=seed,
+        capacity=capacity,
+        **options,
+    )
+    return _build(
+        "standing_wave",
+        dim,
+        shape,
+        dx,
+        dt,
+        depth + amplitude,
+        x,
+        colour,
+        settings,
+        options,
+        capacity,
+    )
+
+
+def wave_frequency(depth: float, mode: int = 1, length: float = 1.0, g: float = 9.81) -> float:
+    """Linear-theory angular frequency [rad/s] of a standing wave: omega^2 = g k tanh(k h)."""
+    k = mode * np.pi / length
+    return float(np.sqrt(g * k * np.tanh(k * depth)))
+
+
 def _coords(name: str, value, dim: int) -> tuple[float, ...]:
     try:
         coords = tuple(value)
@@ -340,7 +422,7 @@ def _coords(name: str, value, dim: int) -> tuple[float, ...]:
     return tuple(check_finite_number(f"{name}[{a}]", c) for a, c in enumerate(coords))
 
 
-SCENES = {"dam_break": dam_break, "tank": tank, "blob": blob}
+SCENES = {"dam_break": dam_break, "tank": tank, "blob": blob, "standing_wave": standing_wave}
 
 
 def describe(params: Params) -> dict:

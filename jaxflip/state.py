@@ -70,6 +70,8 @@ class StepStats:
       divergence: [] max |div u| * dx over fluid cells after projection [m/s].
       max_cfl: [] largest particle displacement per substep, in cells.
       substeps: [] int32, substeps taken.
+      added, removed: [] int32, particles reseeding added and removed in this step.
+      overflow: [] bool, reseeding wanted more particles than the buffer had free slots.
     """
 
     cg_iterations: jax.Array
@@ -77,6 +79,9 @@ class StepStats:
     divergence: jax.Array
     max_cfl: jax.Array
     substeps: jax.Array
+    added: jax.Array
+    removed: jax.Array
+    overflow: jax.Array
 
     @staticmethod
     def zeros(dtype=None) -> StepStats:
@@ -87,6 +92,9 @@ class StepStats:
             divergence=jnp.zeros((), dtype),
             max_cfl=jnp.zeros((), dtype),
             substeps=jnp.zeros((), jnp.int32),
+            added=jnp.zeros((), jnp.int32),
+            removed=jnp.zeros((), jnp.int32),
+            overflow=jnp.zeros((), bool),
         )
 
 
@@ -98,6 +106,8 @@ class State:
     Attributes (N = buffer capacity, d = dimension):
       x: [N, d] particle positions [m].
       v: [N, d] particle velocities [m/s].
+      affine: [N, d, d] APIC affine velocity matrices [1/s] (row a: gradient of velocity
+        component a) when `Config.transfer == "apic"`; [N, 0, 0] (no data) otherwise.
       colour: [N, 3] RGB colour in [0, 1]; it selects the acceleration group.
       alive: [N] bool; dismissed particles and free slots are False and take no part.
       t: [] simulated time [s].
@@ -107,6 +117,7 @@ class State:
 
     x: jax.Array
     v: jax.Array
+    affine: jax.Array
     colour: jax.Array
     alive: jax.Array
     t: jax.Array

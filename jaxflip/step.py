@@ -13,9 +13,11 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
  7. limit           clamp face velocities                         (Gas Limit)
     extrapolate + enforce again, so advection near the surface sees projected velocity
  8. g2p             v <- beta (v + du) + (1 - beta) u_new          (Gas Field to Particle)
+                    or APIC: v <- u_new(x), C <- grad u_new(x)     (Jiang et al. 2015)
  9. advect          x through u_new, RK2                          (Gas Linear Combination P)
 10. collide         walls push particles back in, damped response (POP Collision + wrangle)
 11. dismiss         escaped / too fast / non-finite -> not alive  (removepoint wrangle)
+12. reseed          optional: particle counts per cell kept in a band (after the substeps)
 
 `make_step(config)` binds the static configuration and returns a jitted, pure
 `step(state, params) -> state` that advances `config.dt` in equal substeps. With
@@ -28,30 +30,45 @@ fixed, which is the cheaper choice for gradients (see `rollout`).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
 from jaxflip import advect as advection
-from jaxflip import boundary, collide, dismiss, extrapolate, forces, projection, surface, transfer
+from jaxflip import (
+    boundary,
+    collide,
+    dismiss,
+    extrapolate,
+    forces,
+    projection,
+    reseed,
+    surface,
+    transfer,
+)
 from jaxflip.config import Config
 from jaxflip.state import Params, State, StepStats, validate_params
 
 
-def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, solid_face):
+def _substep(x, v, affine, alive, colour, params: Params, dt, config: Config, solid, solid_face):
     """Advance live particles by one substep `dt` [s]; see the module docstring.
 
     Args:
-      x, v: [N, d]; alive: [N] bool; colour: [N, 3]; dt: [] s;
-      solid: [*shape] bool solid cells; solid_face: per-component solid face masks.
+      x, v: [N, d]; affine: [N, d, d] APIC matrices (APIC) or [N, 0, 0]; alive: [N] bool;
+      colour: [N, 3]; dt: [] s; solid: [*shape] bool solid cells; solid_face:
+      per-component solid face masks.
 
-    Returns: (x, v, alive, stats) with stats a `StepStats` for this substep.
+    Returns: (x, v, affine, alive, stats) with stats a `StepStats` for this substep.
     """
     layers = config.extrapolation_layers
+    apic = config.transfer == "apic"
     v = forces.apply_forces(v, colour, alive, params, dt)
-    u, valid = transfer.p2g(x, v, alive, config)
+    u, valid = transfer.p2g(x, v, alive, config, affine if apic else None)
     fluid = surface.mark_fluid(x, alive, solid, config)
+    phi = surface.liquid_sdf(x, alive, config) if config.free_surface == "ghost" else None
     u, _ = extrapolate.extrapolate(u, valid, solid_face, layers)
     # The FLIP reference field is saved before the boundary is enforced (thesis order: copy
     # vel -> oldvel, then Gas Enforce Boundary): a particle resting on a wall then sees the
@@ -59,15 +76,22 @@ def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, sol
     u_old = u
     u = boundary.enforce_boundary(u, solid_face)
 
-    u_new, _, info = projection.project(u, fluid, solid_face, config)
-    divergence = projection.max_divergence(u_new, fluid)
+    target = None
+    if config.volume_correction:
+        target = surface.volume_correction(x, alive, fluid, solid, dt, config)
+    u_new, _, info = projection.project(u, fluid, solid_face, config, phi, target)
+    divergence = projection.max_divergence(u_new, fluid, target, config.dx)
     u_new = boundary.limit_velocity(u_new, params.velocity_limit)
     # Faces next to fluid now hold projected velocity; refill the air layers from them.
     near_fluid = _faces_near(fluid, config)
     u_new, _ = extrapolate.extrapolate(u_new, near_fluid, solid_face, layers)
     u_new = boundary.enforce_boundary(u_new, solid_face)
 
-    v_new, u_at_x = transfer.g2p(x, v, alive, u_old, u_new, params.flip_ratio, config)
+    if apic:
+        v_new, affine = transfer.g2p_apic(x, v, affine, alive, u_new, config)
+        u_at_x = v_new
+    else:
+        v_new, u_at_x = transfer.g2p(x, v, alive, u_old, u_new, params.flip_ratio, config)
     x_new = advection.advect(x, alive, u_new, u_at_x, v_new, dt, config)
     x_new, v_new = collide.collide_walls(
         x_new, v_new, alive, params.collision_damping, params.friction, config
@@ -76,14 +100,15 @@ def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, sol
 
     displacement2 = jnp.where(alive, jnp.sum((x_new - x) ** 2, axis=1), 0.0)
     max_cfl = jnp.sqrt(jnp.max(lax.stop_gradient(displacement2))) / config.dx
-    stats = StepStats(
+    stats = dataclasses.replace(
+        StepStats.zeros(x.dtype),
         cg_iterations=info.iterations,
         cg_residual=info.residual,
         divergence=divergence,
         max_cfl=max_cfl,
         substeps=jnp.ones((), jnp.int32),
     )
-    return x_new, v_new, alive_new, jax.tree_util.tree_map(lax.stop_gradient, stats)
+    return x_new, v_new, affine, alive_new, jax.tree_util.tree_map(lax.stop_gradient, stats)
 
 
 def _faces_near(fluid: jnp.ndarray, config: Config) -> tuple:
@@ -123,13 +148,16 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
     dtype = state.x.dtype
 
     def one(carry, dt):
-        x, v, alive = carry
-        x, v, alive, stats = _substep(
-            x, v, alive, state.colour, params, dt, config, solid, solid_face
+        x, v, affine, alive = carry
+        x, v, affine, alive, stats = _substep(
+            x, v, affine, alive, state.colour, params, dt, config, solid, solid_face
         )
-        return (x, v, alive), stats
+        return (x, v, affine, alive), stats
 
-    carry = (state.x, state.v, state.alive)
+    affine = state.affine
+    if config.transfer == "apic" and affine.shape[1:] != (config.dim, config.dim):
+        affine = jnp.zeros((state.x.shape[0], config.dim, config.dim), dtype)  # start APIC
+    carry = (state.x, state.v, affine, state.alive)
     if config.max_substeps == config.substeps:
         # Fixed schedule: a plain scan, the cheapest to differentiate.
         dt = jnp.asarray(config.dt / config.substeps, dtype)
@@ -156,11 +184,32 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
         (carry, stats), _ = lax.scan(
             maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
         )
-    x, v, alive = carry
+    x, v, affine, alive = carry
+    colour = state.colour
+    if config.reseed_every:
+
+        def control(args):
+            x, v, affine, colour, alive = args
+            x, v, affine, colour, alive, added, removed, overflow = reseed.reseed(
+                x, v, affine, colour, alive, solid, state.step_index, config
+            )
+            return (x, v, affine, colour, alive), (added, removed, overflow)
+
+        args = (x, v, affine, colour, alive)
+        if config.reseed_every == 1:
+            args, counts = control(args)
+        else:
+            nothing = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+            args, counts = lax.cond(
+                state.step_index % config.reseed_every == 0, control, lambda a: (a, nothing), args
+            )
+        x, v, affine, colour, alive = args
+        stats = dataclasses.replace(stats, added=counts[0], removed=counts[1], overflow=counts[2])
     return State(
         x=x,
         v=v,
-        colour=state.colour,
+        affine=affine,
+        colour=colour,
         alive=alive,
         t=state.t + jnp.asarray(config.dt, state.t.dtype),
         step_index=state.step_index + 1,
@@ -170,7 +219,8 @@ def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -
 
 def _worst_of(stacked: StepStats) -> StepStats:
     """Stats of a scan of substeps (leading axis) reduced to the step's: max, count summed."""
-    return StepStats(
+    return dataclasses.replace(
+        StepStats.zeros(stacked.cg_residual.dtype),
         cg_iterations=jnp.max(stacked.cg_iterations),
         cg_residual=jnp.max(stacked.cg_residual),
         divergence=jnp.max(stacked.divergence),
@@ -181,7 +231,8 @@ def _worst_of(stacked: StepStats) -> StepStats:
 
 def _worst(a: StepStats, b: StepStats) -> StepStats:
     """Element-wise max of two substeps' stats (substep counts add)."""
-    return StepStats(
+    return dataclasses.replace(
+        a,
         cg_iterations=jnp.maximum(a.cg_iterations, b.cg_iterations),
         cg_residual=jnp.maximum(a.cg_residual, b.cg_residual),
         divergence=jnp.maximum(a.divergence, b.divergence),

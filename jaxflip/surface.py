@@ -2,12 +2,20 @@
 
 A cell is FLUID when a live particle lies in it and it is not solid; every other non-solid
 cell is AIR (pressure 0). This is the binary free surface of Foster & Fedkiw / Bridson.
+
+`particle_sdf` is the thesis' Gas Particle to SDF ("closest particle, uniform radius"): at
+each cell centre, the distance to the closest particle minus the particle radius. Each
+particle writes its distance to the 2^d cell centres around it with a scatter-min, so no
+particle-by-cell distance matrix is formed; centres no particle reaches (farther than a
+cell along some axis) get the cap `far` — the SDF is exact only in the band next to the
+particles, which is where the free surface needs it.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxflip import grid
 from jaxflip.config import Config
@@ -34,3 +42,113 @@ def mark_fluid(
     """
     with jax.named_scope("mark_fluid"):
         return (particle_counts(x, alive, config) > 0) & ~solid
+
+
+def particle_sdf(
+    x: jnp.ndarray, alive: jnp.ndarray, config: Config, far: float | None = None
+) -> jnp.ndarray:
+    """[*shape] liquid signed distance at cell centres [m]: min_p |c - x_p| - r, capped.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool (dead particles are ignored).
+      far: value for centres no particle reaches [m] (default 2 dx).
+
+    The radius r is `config.particle_radius * dx`. Gradients flow to the closest particle's
+    position (the norm is guarded so a particle on a centre gives no NaN).
+    """
+    with jax.named_scope("particle_sdf"):
+        far = 2.0 * config.dx if far is None else far
+        radius = config.particle_radius * config.dx
+        stencil = grid.cell_stencil(x, config)
+        centres_per_axis = [
+            config.origin[k] + (jnp.arange(n, dtype=x.dtype) + 0.5) * config.dx
+            for k, n in enumerate(config.shape)
+        ]
+        strides = grid.strides(config.shape)
+        phi = jnp.full((config.n_cells,), far, x.dtype)
+        for index in stencil.index:
+            d2 = 0.0
+            for k in range(config.dim):
+                centre = centres_per_axis[k][(index // strides[k]) % config.shape[k]]
+                d2 = d2 + (centre - x[:, k]) ** 2
+            positive = d2 > 0
+            distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
+            value = jnp.where(alive, distance - radius, far)
+            phi = phi.at[index].min(value)
+        return phi.reshape(config.shape)
+
+
+def smooth(field: jnp.ndarray) -> jnp.ndarray:
+    """One pass of the separable [1, 2, 1] / 4 filter along every axis, with the boundary
+    value repeated (the walls neither add nor remove liquid)."""
+    for axis in range(field.ndim):
+        pad = [(0, 0)] * field.ndim
+        pad[axis] = (1, 1)
+        padded = jnp.pad(field, pad, mode="edge")
+        lo = tuple(slice(0, -2) if k == axis else slice(None) for k in range(field.ndim))
+        mid = tuple(slice(1, -1) if k == axis else slice(None) for k in range(field.ndim))
+        hi = tuple(slice(2, None) if k == axis else slice(None) for k in range(field.ndim))
+        field = 0.25 * padded[lo] + 0.5 * padded[mid] + 0.25 * padded[hi]
+    return field
+
+
+def liquid_sdf(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """`particle_sdf` followed by `config.surface_smoothing` passes of `smooth` (the
+    filter keeps linear fields, so a flat surface stays where it is)."""
+    phi = particle_sdf(x, alive, config)
+    for _ in range(config.surface_smoothing):
+        phi = smooth(phi)
+    return phi
+
+
+def particle_density(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """[*shape] particles near each cell centre (hat-weighted) over `particles_per_cell`:
+    about 1 in liquid seeded at the nominal density, more where particles crowd."""
+    stencil = grid.cell_stencil(x, config)
+    rho = grid.scatter(alive.astype(x.dtype), stencil) / config.particles_per_cell
+    return rho.reshape(config.shape)
+
+
+def surrounded(full: jnp.ndarray) -> jnp.ndarray:
+    """[*shape] bool: every axis neighbour of the cell is `full` (outside the domain counts
+    as full: the walls are solid)."""
+    out = jnp.ones(full.shape, bool)
+    for axis in range(full.ndim):
+        pad = [(0, 0)] * full.ndim
+        pad[axis] = (1, 1)
+        padded = jnp.pad(full, pad, constant_values=True)
+        lo = tuple(slice(0, -2) if k == axis else slice(None) for k in range(full.ndim))
+        hi = tuple(slice(2, None) if k == axis else slice(None) for k in range(full.ndim))
+        out = out & padded[lo] & padded[hi]
+    return out
+
+
+def interior_cells(counts: jnp.ndarray, solid: jnp.ndarray) -> jnp.ndarray:
+    """[*shape] bool: cells with particles whose every axis neighbour has particles or is
+    solid (the domain walls count as solid) — liquid that is not at the free surface."""
+    return (counts > 0) & surrounded((counts > 0) | solid)
+
+
+def volume_correction(
+    x: jnp.ndarray,
+    alive: jnp.ndarray,
+    fluid: jnp.ndarray,
+    solid: jnp.ndarray,
+    dt,
+    config: Config,
+) -> jnp.ndarray:
+    """[*shape] divergence target [1/s] that drives the particle density back to nominal.
+
+    FLIP particles slowly bunch up, and the liquid they mark shrinks (a dam break loses
+    ~17 % of its occupied cells in 5 s at 64^2). Where the hat-weighted particle density
+    rho is off nominal by more than `volume_slack`, the projection is asked for
+    div u = strength * (rho - 1 -+ slack) / dt instead of 0: crowded liquid expands, and
+    sparse interior liquid contracts (surface cells are legitimately part-full and are only
+    ever expanded). Carries no gradient (a discrete, slowly varying correction).
+    """
+    rho = lax.stop_gradient(particle_density(x, alive, config))
+    interior = interior_cells(particle_counts(x, alive, config), solid)
+    slack = config.volume_slack
+    excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)
+    excess = jnp.where(interior & (rho < 1.0 - slack), rho - 1.0 + slack, excess)
+    return jnp.where(fluid, config.volume_correction * excess / dt, 0.0)

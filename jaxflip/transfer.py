@@ -7,6 +7,11 @@
     v_p <- beta * (v_p + (u_new - u_old)(x_p)) + (1 - beta) * u_new(x_p),
 
 beta the FLIP ratio (1 = FLIP "add", 0 = PIC "copy").
+
+APIC (Jiang, Schroeder, Selle, Teran & Stomakhin 2015) keeps an affine velocity matrix C_p
+per particle (row a: the gradient of velocity component a). P2G splats the affine velocity
+v_p + C_p (x_i - x_p) instead of v_p, and `g2p_apic` takes v_p = u(x_p) and
+C_p[a] = sum_i u_a,i grad w_ip: as little dissipation of rotation as FLIP, none of its noise.
 """
 
 from __future__ import annotations
@@ -21,12 +26,18 @@ MACVelocity = tuple[jnp.ndarray, ...]
 
 
 def p2g(
-    x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config
+    x: jnp.ndarray,
+    v: jnp.ndarray,
+    alive: jnp.ndarray,
+    config: Config,
+    affine: jnp.ndarray | None = None,
 ) -> tuple[MACVelocity, tuple[jnp.ndarray, ...]]:
     """Particles to MAC face velocities.
 
     Args:
       x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool (dead weigh 0).
+      affine: optional [N, d, d] APIC matrices [1/s]; node i then receives
+        v_a + affine[a] . (x_i - x_p) for component a.
 
     Returns:
       u: tuple of d face arrays [m/s] (see `grid`), the hat-weighted mean particle velocity,
@@ -39,7 +50,23 @@ def p2g(
         for axis in range(config.dim):
             lattice = grid.face_shape(config.shape, axis)
             stencil = grid.face_stencil(x, config, axis)
-            splat = grid.scatter(jnp.stack([mass * v[:, axis], mass], axis=1), stencil)
+            if affine is None:
+                splat = grid.scatter(jnp.stack([mass * v[:, axis], mass], axis=1), stencil)
+            else:
+                contributions = tuple(
+                    (w * mass)[:, None]
+                    * jnp.stack(
+                        [
+                            v[:, axis] + jnp.sum(affine[:, axis, :] * offset, axis=1),
+                            jnp.ones_like(mass),
+                        ],
+                        axis=1,
+                    )
+                    for w, offset in zip(
+                        stencil.weight, grid.node_offsets(stencil, config.dx), strict=True
+                    )
+                )
+                splat = grid.scatter_corners(contributions, stencil)
             momentum, weight_sum = splat[:, 0], splat[:, 1]
             has_weight = weight_sum > 0
             safe_sum = jnp.where(has_weight, weight_sum, 1.0)  # double where: no 0/0 gradient
@@ -87,3 +114,31 @@ def g2p(
         v_flip = v + jnp.stack(change, axis=1)
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
         return jnp.where(alive[:, None], v_new, v), u_pic
+
+
+def g2p_apic(
+    x: jnp.ndarray,
+    v: jnp.ndarray,
+    affine: jnp.ndarray,
+    alive: jnp.ndarray,
+    u_new: MACVelocity,
+    config: Config,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """APIC grid to particles: v_p = u(x_p), affine_p[a] = grad u_a (x_p).
+
+    Args:
+      x: [N, d] positions [m]; v: [N, d] and affine: [N, d, d] current values (kept for dead
+        particles); alive: [N] bool; u_new: projected MAC velocity [m/s].
+
+    Returns: (v [N, d] m/s, affine [N, d, d] 1/s).
+    """
+    with jax.named_scope("g2p_apic"):
+        values, gradients = [], []
+        for axis in range(config.dim):
+            stencil = grid.face_stencil(x, config, axis)
+            flat = u_new[axis].reshape(-1)
+            values.append(grid.gather(flat, stencil))
+            gradients.append(grid.gather_gradient(flat, stencil, config.dx))
+        v_new = jnp.stack(values, axis=1)
+        c_new = jnp.stack(gradients, axis=1)
+        return (jnp.where(alive[:, None], v_new, v), jnp.where(alive[:, None, None], c_new, affine))

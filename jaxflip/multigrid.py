@@ -1,0 +1,194 @@
+"""Geometric multigrid V-cycle as a conjugate-gradient preconditioner (MGPCG).
+
+McAdams, Sifakis & Teran, "A parallel multigrid Poisson solver for fluids simulation on
+large grids" (SCA 2010): Jacobi-preconditioned CG needs O(n) iterations on an n-cell-wide
+grid, while CG preconditioned by one multigrid V-cycle needs a nearly constant number.
+
+The hierarchy is rebuilt inside the step from the fine pressure system (cheap reductions):
+
+- cells: a coarse cell is AIR (Dirichlet) if any of its 2^d children is air, else FLUID if
+  any child is fluid, else SOLID — Dirichlet first keeps every coarse problem
+  non-singular;
+- faces: a coarse face's coefficient is the mean of the 2^(d-1) fine face coefficients it
+  covers (solid = 0, open = 1; fractional or ghost-fluid values average the same way);
+- transfers: cell-centred (bi/tri)linear prolongation P (weights 3/4, 1/4 per axis, clamped
+  at the domain walls) and restriction R = 2^(2-d) P^T, which is the averaging restriction
+  rescaled to the coarse grid's dx^2-scaled equation;
+- smoothing: damped Jacobi (omega = 2/3), `sweeps` before and after the coarse correction,
+  `coarse_sweeps` Jacobi sweeps on the coarsest level.
+
+Every piece is linear and R is proportional to P^T, with the same smoother before and
+after, so the V-cycle is a fixed symmetric positive definite operator: a valid CG
+preconditioner, and the adjoint solve of `lax.custom_linear_solve` uses it unchanged.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import lax
+
+from jaxflip.projection import PressureSystem, apply_pressure_operator, make_pressure_system
+
+OMEGA = 2.0 / 3.0  # Jacobi damping: smooths the high frequencies of the 2d+1 point stencil
+
+
+def coarse_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
+    return tuple((n + 1) // 2 for n in shape)
+
+
+def level_shapes(shape: tuple[int, ...], coarsest: int = 4) -> list[tuple[int, ...]]:
+    """Grid shapes from fine to coarse; coarsen while every axis has >= 2 * coarsest cells."""
+    shapes = [tuple(shape)]
+    while min(shapes[-1]) >= 2 * coarsest:
+        shapes.append(coarse_shape(shapes[-1]))
+    return shapes
+
+
+def _pad_to_even(a: jnp.ndarray, value) -> jnp.ndarray:
+    pad = [(0, n % 2) for n in a.shape]
+    return jnp.pad(a, pad, constant_values=value)
+
+
+def _pair_reduce(a: jnp.ndarray, axis: int, op) -> jnp.ndarray:
+    """Combine neighbouring pairs (2i, 2i+1) along `axis` (length must be even)."""
+    shape = a.shape[:axis] + (a.shape[axis] // 2, 2) + a.shape[axis + 1 :]
+    return op(a.reshape(shape), axis=axis + 1)
+
+
+def coarsen_cells(fluid: jnp.ndarray, air: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Coarse (fluid, air) masks: air wins over fluid, fluid over solid."""
+    fluid = _pad_to_even(fluid, False)
+    air = _pad_to_even(air, False)  # padding cells count as solid
+    for axis in range(fluid.ndim):
+        fluid = _pair_reduce(fluid, axis, jnp.any)
+        air = _pair_reduce(air, axis, jnp.any)
+    return fluid & ~air, air
+
+
+def coarsen_faces(weight: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """Coarse face coefficients of component `axis` from the fine ones (mean of the covered
+    fine faces; faces outside the fine grid count as solid)."""
+    ndim = weight.ndim
+    n_fine = weight.shape[axis] - 1  # fine cells along the axis
+    n_coarse = (n_fine + 1) // 2
+    # Coarse face I sits on fine face 2I; pad so fine face 2 * n_coarse exists (a wall).
+    pad = [(0, 0)] * ndim
+    pad[axis] = (0, 2 * n_coarse + 1 - weight.shape[axis])
+    w = jnp.pad(weight, pad)
+    index = [slice(None)] * ndim
+    index[axis] = slice(0, None, 2)
+    w = w[tuple(index)]
+    for other in range(ndim):
+        if other != axis:
+            w = _pair_reduce(_pad_to_even_axis(w, other), other, jnp.mean)
+    return w
+
+
+def _pad_to_even_axis(a: jnp.ndarray, axis: int) -> jnp.ndarray:
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (0, a.shape[axis] % 2)
+    return jnp.pad(a, pad)
+
+
+def _take(a, axis, sl):
+    index = [slice(None)] * a.ndim
+    index[axis] = sl
+    return a[tuple(index)]
+
+
+def prolong_axis(c: jnp.ndarray, axis: int, n_fine: int) -> jnp.ndarray:
+    """Cell-centred linear interpolation along `axis`: coarse length N -> fine `n_fine`."""
+    lower = jnp.concatenate([_take(c, axis, slice(0, 1)), _take(c, axis, slice(0, -1))], axis)
+    upper = jnp.concatenate([_take(c, axis, slice(1, None)), _take(c, axis, slice(-1, None))], axis)
+    even = 0.75 * c + 0.25 * lower
+    odd = 0.75 * c + 0.25 * upper
+    fine = jnp.stack([even, odd], axis=axis + 1)
+    shape = c.shape[:axis] + (2 * c.shape[axis],) + c.shape[axis + 1 :]
+    return _take(fine.reshape(shape), axis, slice(0, n_fine))
+
+
+def restrict_axis(f: jnp.ndarray, axis: int, n_coarse: int) -> jnp.ndarray:
+    """The transpose of `prolong_axis`: fine length n -> coarse `n_coarse`."""
+    pad = [(0, 0)] * f.ndim
+    pad[axis] = (0, 2 * n_coarse - f.shape[axis])
+    f = jnp.pad(f, pad)
+    even = _take(f, axis, slice(0, None, 2))
+    odd = _take(f, axis, slice(1, None, 2))
+    zero = jnp.zeros_like(_take(even, axis, slice(0, 1)))
+    # Transposes of the clamped shifts in `prolong_axis`.
+    t_lower = jnp.concatenate([_take(even, axis, slice(1, None)), zero], axis)
+    t_lower = t_lower + jnp.concatenate(
+        [_take(even, axis, slice(0, 1)), jnp.zeros_like(_take(even, axis, slice(1, None)))], axis
+    )
+    t_upper = jnp.concatenate([zero, _take(odd, axis, slice(0, -1))], axis)
+    t_upper = t_upper + jnp.concatenate(
+        [jnp.zeros_like(_take(odd, axis, slice(0, -1))), _take(odd, axis, slice(-1, None))], axis
+    )
+    return 0.75 * (even + odd) + 0.25 * (t_lower + t_upper)
+
+
+def prolong(c: jnp.ndarray, fine_shape: tuple[int, ...]) -> jnp.ndarray:
+    for axis, n in enumerate(fine_shape):
+        c = prolong_axis(c, axis, n)
+    return c
+
+
+def restrict(f: jnp.ndarray, coarse: tuple[int, ...]) -> jnp.ndarray:
+    """2^(2-d) P^T f: the residual of the fine dx^2-scaled system as the coarse one's rhs."""
+    for axis, n in enumerate(coarse):
+        f = restrict_axis(f, axis, n)
+    return f * 2.0 ** (2 - f.ndim)
+
+
+def build_hierarchy(system: PressureSystem, coarsest: int = 4) -> list[PressureSystem]:
+    """Fine-to-coarse list of pressure systems (see the module docstring)."""
+    levels = [system]
+    shapes = level_shapes(system.fluid.shape, coarsest)
+    fluid, air = system.fluid, system.air
+    weights = system.coefficient
+    for _ in shapes[1:]:
+        fluid, air = coarsen_cells(fluid, air)
+        weights = tuple(coarsen_faces(w, axis) for axis, w in enumerate(weights))
+        levels.append(make_pressure_system(fluid, weights=weights, air=air))
+    return levels
+
+
+def jacobi(system: PressureSystem, r: jnp.ndarray, z: jnp.ndarray, sweeps: int) -> jnp.ndarray:
+    """`sweeps` damped Jacobi sweeps on A z = r (0 off the fluid cells)."""
+    inverse_diagonal = jnp.where(system.fluid, OMEGA / system.diagonal, 0.0)
+
+    def sweep(_, z):
+        return z + inverse_diagonal * (r - apply_pressure_operator(z, system))
+
+    # A rolled loop keeps the compiled V-cycle small (many sweeps on the coarsest level).
+    return lax.fori_loop(0, sweeps, sweep, z)
+
+
+def v_cycle(
+    levels: list[PressureSystem],
+    r: jnp.ndarray,
+    sweeps: int = 2,
+    coarse_sweeps: int = 24,
+    level: int = 0,
+) -> jnp.ndarray:
+    """z = M^-1 r for the fine system levels[0], by one V-cycle from z = 0."""
+    system = levels[level]
+    if level == len(levels) - 1:
+        return jacobi(system, r, jnp.zeros_like(r), coarse_sweeps)
+    z = jacobi(system, r, jnp.zeros_like(r), sweeps)
+    residual = jnp.where(system.fluid, r - apply_pressure_operator(z, system), 0.0)
+    coarse = levels[level + 1]
+    r_coarse = jnp.where(coarse.fluid, restrict(residual, coarse.fluid.shape), 0.0)
+    e_coarse = v_cycle(levels, r_coarse, sweeps, coarse_sweeps, level + 1)
+    z = z + jnp.where(system.fluid, prolong(e_coarse, r.shape), 0.0)
+    return jacobi(system, r, z, sweeps)
+
+
+def make_preconditioner(system: PressureSystem, sweeps: int = 2, coarsest: int = 4):
+    """The V-cycle preconditioner r -> M^-1 r of `system`."""
+    levels = build_hierarchy(system, coarsest)
+
+    def precondition(r):
+        return v_cycle(levels, r, sweeps)
+
+    return precondition
