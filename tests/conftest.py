@@ -21,3 +21,63 @@ def kinetic_energy(state) -> float:
     """Mean kinetic energy per unit mass of the live particles [m^2/s^2]."""
     v = np.asarray(state.v)[np.asarray(state.alive)]
     return float(0.5 * np.mean(np.sum(v**2, axis=1)))
+
+
+@pytest.fixture(scope="session")
+def small_runs(tmp_path_factory):
+    """Two short dam-break files written by `jaxflip.runner` (2D at 16 cells, 3D at 10)."""
+    from jaxflip import runner
+
+    folder = tmp_path_factory.mktemp("small_runs")
+    paths = {}
+    for dim, resolution in ((2, 16), (3, 10)):
+        plan = runner.RunPlan(
+            "dam_break", {"dim": dim, "resolution": resolution}, seconds=0.2, fps=20
+        )
+        paths[dim] = folder / f"d{dim}.h5"
+        runner.start(plan, paths[dim])
+    return paths
+
+
+class _Cli:
+    """`python -m jaxflip.cli` in fresh processes, as users run it: float32 (no
+    JAX_ENABLE_X64), and this checkout first on PYTHONPATH so the child imports the code under
+    test whatever is installed."""
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def env(self) -> dict:
+        env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [self.root, env.get("PYTHONPATH")]))
+        return env
+
+    def run(self, *args, cwd, timeout=600):
+        import subprocess
+        import sys
+
+        return subprocess.run(
+            [sys.executable, "-m", "jaxflip.cli", *map(str, args)],
+            cwd=cwd,
+            env=self.env(),
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
+
+    def start(self, *args, cwd):
+        import subprocess
+        import sys
+
+        return subprocess.Popen(
+            [sys.executable, "-m", "jaxflip.cli", *map(str, args)],
+            cwd=cwd,
+            env=self.env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+
+@pytest.fixture(scope="session")
+def cli():
+    return _Cli()
