@@ -1,10 +1,13 @@
 """Particle count control: keep the particle density of the liquid inside a band.
 
-FLIP particles drift apart in some places and bunch up in others. After a step, holes —
-liquid cells whose particle density (hat-weighted, in particles per cell) is below
-`reseed_min` while their 2d neighbours are all well filled or solid — are topped up to
-`particles_per_cell`, and particles where the density exceeds `reseed_max` are removed at
-random so that on average `reseed_max` remain. New particles go into dead slots of the
+FLIP particles drift apart in some places and bunch up in others. Densities here are
+hat-weighted particle counts at cell centres, in particles per cell (the raw count of one
+cell jumps with every particle that crosses a face and would reseed all the time). After a
+step, holes — cells whose density is below `reseed_min` while their 2d neighbours are all at
+least 3/4 of nominal or solid — are topped up to `particles_per_cell`, and particles where
+the density exceeds `reseed_max` are removed at random so that on average `reseed_max`
+remain. Spray, sheets and the free surface have sparse neighbours and are left alone:
+filling them would invent liquid. New particles go into dead slots of the
 fixed buffer (in slot order), at uniformly random positions in their cell, copying the
 velocity, APIC matrix and colour of a particle already there (so colours stay categorical).
 When the buffer has too few dead slots the request is cut short and `StepStats.overflow` is
@@ -21,6 +24,20 @@ import jax.numpy as jnp
 
 from jaxflip import grid, surface
 from jaxflip.config import Config
+
+
+def _fill_from_neighbours(representative: jnp.ndarray, missing: int) -> jnp.ndarray:
+    """Cells without a representative (value `missing`) take the smallest of their axis
+    neighbours'."""
+    out = representative
+    for axis in range(representative.ndim):
+        for shift in (1, -1):
+            neighbour = jnp.roll(representative, shift, axis=axis)
+            edge = [slice(None)] * representative.ndim
+            edge[axis] = 0 if shift == 1 else -1
+            neighbour = neighbour.at[tuple(edge)].set(missing)  # no wrap-around
+            out = jnp.where(representative == missing, jnp.minimum(out, neighbour), out)
+    return out
 
 
 def reseed(x, v, affine, colour, alive, solid, step_index, config: Config):
@@ -53,19 +70,21 @@ def reseed(x, v, affine, colour, alive, solid, step_index, config: Config):
         removed_mask = alive & ~survive
         alive = alive & survive
 
-        # Top up: holes — cells below min whose neighbours are all well filled (>= 3/4 of
-        # nominal) or solid — get back to nominal. Spray, sheets and the surface, whose
-        # neighbours are sparse, are left alone: filling them would invent liquid.
+        # Top up the holes (see the module docstring).
         dense = (density >= 0.75 * config.particles_per_cell).reshape(config.shape)
-        interior = (counts > 0) & surface.surrounded(dense | solid).reshape(-1)
+        hole = surface.surrounded(dense | solid).reshape(-1) & ~solid.reshape(-1)
         deficit = jnp.round(config.particles_per_cell - density).astype(jnp.int32)
-        want = jnp.where(interior & (density < config.reseed_min), jnp.maximum(deficit, 0), 0)
-        cumulative = jnp.cumsum(want)
-        requested = cumulative[-1]
-        # A representative particle per cell: the lowest-index live one.
+        want = jnp.where(hole & (density < config.reseed_min), jnp.maximum(deficit, 0), 0)
+        # A representative particle per cell, whose velocity, APIC matrix and colour the new
+        # ones copy: the lowest-index live one in the cell, else in a neighbour (an empty hole).
         index = jnp.arange(n, dtype=jnp.int32)
         representative = jnp.full((config.n_cells,), n, jnp.int32)
         representative = representative.at[cell].min(jnp.where(alive, index, n))
+        representative = _fill_from_neighbours(representative.reshape(config.shape), n)
+        representative = representative.reshape(-1)
+        want = jnp.where(representative < n, want, 0)
+        cumulative = jnp.cumsum(want)
+        requested = cumulative[-1]
         dead_slots = jnp.nonzero(~alive & ~removed_mask, size=n, fill_value=n)[0]
         available = jnp.sum(~alive & ~removed_mask)
         rank = index  # the rank-th new particle goes into the rank-th free slot
