@@ -1,19 +1,58 @@
 """Solid boundaries on the grid: the thesis' Gas Enforce Boundary.
 
 The domain box is a solid: its wall faces (index 0 and n_a of each face array) carry zero
-normal velocity. Solid cells inside the domain (static colliders) make every face they touch a
-solid face too. Solid faces are Neumann boundaries of the pressure solve: no flux crosses them
-and the projection never changes them.
+normal velocity. Solid cells inside the domain make every face they touch a solid face too.
+Solid faces are Neumann boundaries of the pressure solve: no flux crosses them and the
+projection never changes them.
+
+Colliders (`Config.colliders`, signed distance fields) enter through `make_geometry`, once per
+`make_step` on the host. With `Config.collider_faces == "fractional"` (default) every face
+gets the fraction of its area outside the solids (Batty, Bertails & Bridson 2007; Bridson
+2015 ch. 5): the pressure operator weights each face's flux by it, so liquid slides smoothly
+along sloped and curved walls instead of along voxel stairs. The fraction is the mean of a
+ramp `clip(phi / h, 0, 1)` over `k^(d-1)` sample points on the face (k = 8 in 2D, 4 in 3D,
+h = dx / k), so a face lying on a solid's surface is closed, and fractions below
+`MIN_FACE_FRACTION` are rounded to 0 (they only slow the solver down). With "binary", cells
+whose centre is inside a solid are solid cells, as in the thesis' voxelised collision field.
 """
 
 from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxflip import colliders as collider_sdf
+from jaxflip import grid
 from jaxflip.config import Config
 from jaxflip.transfer import MACVelocity
+
+FACE_SAMPLES = {2: 8, 3: 4}  # samples per face edge
+MIN_FACE_FRACTION = 0.02
+
+
+class SolidGeometry(NamedTuple):
+    """The static solid geometry of a grid (host numpy arrays).
+
+    Attributes:
+      solid: [*shape] bool, cells that can never hold liquid (every face closed, or a solid
+        cell given explicitly or by binary voxelisation).
+      face_weight: d face arrays in [0, 1], the open (non-solid) fraction of each face; 0 on
+        the domain walls.
+      solid_face: d bool face arrays, `face_weight == 0`: zero normal velocity, no flux.
+      cut: [*shape] bool, cells whose centre lies inside a collider but that keep an open
+        face (fractional faces only). Particles rarely fill their sliver of liquid, so such
+        a cell next to a fluid cell counts as fluid (`wet_cut_cells`) instead of opening an
+        air pocket (p = 0) inside the liquid that would suck it in.
+    """
+
+    solid: np.ndarray
+    face_weight: tuple
+    solid_face: tuple
+    cut: np.ndarray
 
 
 def solid_faces(solid: np.ndarray | jnp.ndarray, config: Config) -> tuple:
@@ -52,3 +91,88 @@ def limit_velocity(u: MACVelocity, velocity_limit) -> MACVelocity:
     """The thesis' Gas Limit: clamp each face velocity to [-limit, limit] [m/s]."""
     with jax.named_scope("limit_velocity"):
         return tuple(jnp.clip(c, -velocity_limit, velocity_limit) for c in u)
+
+
+def collider_face_fractions(config: Config) -> tuple:
+    """Per component, the fraction of each face outside every collider (host float64 arrays;
+    the domain-wall faces are not treated here). See the module docstring."""
+    colliders = config.colliders
+    dim = config.dim
+    k = FACE_SAMPLES[dim]
+    ramp = config.dx / k
+    offsets = (np.arange(k) + 0.5) / k - 0.5  # sample positions across a face, in cells
+    fractions = []
+    for axis in range(dim):
+        centres = grid.face_centres(config, axis)
+        tangential = [a for a in range(dim) if a != axis]
+        total = np.zeros(centres.shape[:-1])
+        for sample in itertools.product(offsets, repeat=dim - 1):
+            shift = np.zeros(dim)
+            shift[tangential] = np.asarray(sample) * config.dx
+            phi = collider_sdf.evaluate(colliders, centres + shift)
+            total += np.clip(phi / ramp, 0.0, 1.0)
+        fraction = total / k ** (dim - 1)
+        fractions.append(np.where(fraction < MIN_FACE_FRACTION, 0.0, fraction))
+    return tuple(fractions)
+
+
+def collider_cells(config: Config) -> np.ndarray:
+    """[*shape] bool, cells whose centre lies inside a collider (binary voxelisation)."""
+    if not config.colliders:
+        return np.zeros(config.shape, bool)
+    return collider_sdf.evaluate(config.colliders, grid.cell_centres(config)) < 0
+
+
+def _closed_cells(face_weight: tuple, config: Config) -> np.ndarray:
+    closed = np.ones(config.shape, bool)
+    for axis, w in enumerate(face_weight):
+        lower = tuple(slice(0, -1) if k == axis else slice(None) for k in range(config.dim))
+        upper = tuple(slice(1, None) if k == axis else slice(None) for k in range(config.dim))
+        closed &= (w[lower] == 0) & (w[upper] == 0)
+    return closed
+
+
+def make_geometry(config: Config, solid: np.ndarray | None = None) -> SolidGeometry:
+    """The static solid geometry of `config`: domain walls, `config.colliders` and optional
+    extra solid cells `solid` [*shape] bool. Runs on the host, once per `make_step`."""
+    solid = np.zeros(config.shape, bool) if solid is None else np.asarray(solid, bool)
+    if solid.shape != config.shape:
+        raise ValueError(f"solid must have shape {config.shape}, got {solid.shape}")
+    if config.colliders and config.collider_faces == "binary":
+        solid = solid | collider_cells(config)
+    walls = solid_faces(solid, config)
+    weights = [(~s).astype(np.float64) for s in walls]
+    cut = np.zeros(config.shape, bool)
+    if config.colliders and config.collider_faces == "fractional":
+        weights = [w * f for w, f in zip(weights, collider_face_fractions(config), strict=True)]
+        solid = solid | _closed_cells(weights, config)
+        cut = collider_cells(config) & ~solid
+    weights = tuple(weights)
+    return SolidGeometry(
+        solid=solid, face_weight=weights, solid_face=tuple(w == 0 for w in weights), cut=cut
+    )
+
+
+def wet_cut_cells(fluid: jnp.ndarray, cut: jnp.ndarray, face_weight: tuple) -> jnp.ndarray:
+    """`fluid` plus the `cut` cells that share an open face with a fluid cell.
+
+    Args:
+      fluid: [*shape] bool cells holding liquid; cut: [*shape] bool (see `SolidGeometry`);
+      face_weight: the open fractions per face.
+    """
+    with jax.named_scope("wet_cut_cells"):
+        dim = fluid.ndim
+        wet = jnp.zeros_like(fluid)
+        for axis, w in enumerate(face_weight):
+            inner = tuple(slice(1, -1) if k == axis else slice(None) for k in range(dim))
+            open_inner = w[inner] > 0  # interior faces: between cells i - 1 and i along axis
+            lower = tuple(slice(0, -1) if k == axis else slice(None) for k in range(dim))
+            upper = tuple(slice(1, None) if k == axis else slice(None) for k in range(dim))
+            from_below = open_inner & fluid[lower]  # reaches the cell above the face
+            from_above = open_inner & fluid[upper]  # reaches the cell below the face
+            pad_lo = [(0, 0)] * dim
+            pad_hi = [(0, 0)] * dim
+            pad_lo[axis] = (1, 0)
+            pad_hi[axis] = (0, 1)
+            wet = wet | jnp.pad(from_below, pad_lo) | jnp.pad(from_above, pad_hi)
+        return fluid | (cut & wet)

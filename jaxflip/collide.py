@@ -5,9 +5,20 @@ The thesis detects hits with POP Collision Detect and runs the VEX wrangle
     if (@hitnum == 1) v@v = -v@v * 0.7;  if (v@v.y < 0) v@v.y = -v@v.y;
 
 i.e. reverse and damp the whole velocity, then make sure it no longer points into the solid.
-`collision_response` offers that rule ("thesis") and the usual physical one ("reflect":
-reverse and damp only the inward normal component, keep the tangential part minus friction).
+`collision_response` offers that rule ("thesis"), the usual physical one ("reflect":
+reverse and damp only the inward normal component, keep the tangential part minus friction)
+and "slip" (drop the inward normal component, keep the tangential part minus friction).
 The domain walls are a solid box around the grid; `collide_walls` clamps particles inside it.
+
+`collide_colliders` handles `Config.colliders` (signed distance fields): a particle inside a
+solid (phi < 0) is moved along the SDF gradient g to `collider_margin * dx` outside, by the
+Newton step x <- x + (margin - phi(x)) g / |g|^2 (twice, so corners of unions and sampled
+fields converge), and gets the `collider_response` with the normal g / |g| at its new
+position. A particle resting
+at the margin is not hit again until it moves inside.
+Everything is differentiable: the normal is `jax.grad` of the SDF, normalised with the
+double-`where` guard, so damper and friction gradients are finite and match finite
+differences (tests/test_gradients.py).
 """
 
 from __future__ import annotations
@@ -15,7 +26,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxflip import colliders as collider_sdf
 from jaxflip.config import Config
+
+PUSH_ITERATIONS = 2
 
 
 def collision_response(
@@ -28,14 +42,17 @@ def collision_response(
       normal: [N, d] unit normals pointing out of the solid (into the liquid).
       hit: [N] bool, particles in contact; others keep `v`.
       damping: [] the damper in [0, 1] (fraction of normal speed kept; thesis 0.7).
-      friction: [] in [0, 1], fraction of tangential speed removed ("reflect" only).
-      mode: "reflect" or "thesis" (see module docstring).
+      friction: [] in [0, 1], fraction of tangential speed removed ("reflect", "slip").
+      mode: "reflect", "thesis" or "slip" (see module docstring).
     """
     v_normal = jnp.sum(v * normal, axis=1, keepdims=True)
     if mode == "thesis":
         reversed_v = -damping * v
         still_inward = jnp.minimum(jnp.sum(reversed_v * normal, axis=1, keepdims=True), 0.0)
         v_new = reversed_v - still_inward * normal
+    elif mode == "slip":
+        tangential = v - v_normal * normal
+        v_new = (1.0 - friction) * tangential + jnp.maximum(v_normal, 0.0) * normal
     else:
         tangential = v - v_normal * normal
         new_normal = jnp.where(v_normal < 0, -damping * v_normal, v_normal)
@@ -68,3 +85,61 @@ def collide_walls(
         v_new = collision_response(v, normal, hit, damping, friction, config.wall_response)
         x_new = jnp.where(alive[:, None], jnp.clip(x, low, high), x)
         return x_new, v_new
+
+
+def push_out(x: jnp.ndarray, alive: jnp.ndarray, colliders: tuple, margin) -> tuple:
+    """Move live points inside the union of `colliders` out to `margin` [m] outside its
+    surface, along the SDF gradient g.
+
+    Each of the `PUSH_ITERATIONS` moves is the Newton step x += (margin - phi) g / |g|^2 on
+    the points still short of the margin: the projection to the surface for an exact SDF
+    (|g| = 1), and quick to converge for sampled fields, whose |g| is not exactly 1.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool (dead points never move).
+
+    Returns: (x, hit, normal): new positions [N, d], which points were moved [N] bool, and
+      the unit outward normal g / |g| at the new positions [N, d].
+    """
+    phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
+    hit = alive & (phi < 0)
+    for _ in range(PUSH_ITERATIONS):
+        grad2 = jnp.sum(grad * grad, axis=1)
+        move = hit & (phi < margin) & (grad2 > 0)
+        safe = jnp.where(move, grad2, 1.0)
+        step = jnp.where(move, (margin - phi) / safe, 0.0)
+        x = x + step[:, None] * grad
+        phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
+    norm2 = jnp.sum(grad * grad, axis=1, keepdims=True)
+    ok = norm2 > 0
+    normal = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)
+    return x, hit, normal
+
+
+def collide_colliders(
+    x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, damping, friction, config: Config
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Push live particles out of `config.colliders` and give them the collision response.
+
+    Args:
+      x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool;
+      damping, friction: [] the `Params` damper and friction.
+
+    Returns: (x, v); unchanged when there are no colliders.
+    """
+    if not config.colliders:
+        return x, v
+    with jax.named_scope("collide_colliders"):
+        margin = config.collider_margin * config.dx
+        x_new, hit, normal = push_out(x, alive, config.colliders, margin)
+        v_new = collision_response(v, normal, hit, damping, friction, config.collider_response)
+        return x_new, v_new
+
+
+def clamp_to_domain(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """Positions of live particles clipped to `config.wall_margin` cells inside the domain
+    (after a collider pushed one through a wall); no velocity response."""
+    margin = config.wall_margin * config.dx
+    low = jnp.asarray(config.origin, x.dtype) + margin
+    high = low - 2 * margin + jnp.asarray(config.domain_size, x.dtype)
+    return jnp.where(alive[:, None], jnp.clip(x, low, high), x)

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 PRECONDITIONERS = ("jacobi", "none")
 ADVECTION_SCHEMES = ("rk2", "euler", "particle")
 WALL_RESPONSES = ("reflect", "thesis")
+COLLIDER_RESPONSES = ("thesis", "reflect", "slip")
+COLLIDER_FACES = ("fractional", "binary")
 MIN_CELLS_PER_AXIS = 4
 
 
@@ -92,6 +94,16 @@ class Config:
         "thesis" - the thesis' VEX rule `v = -damper * v`, then no inward normal component.
       wall_margin: particles are kept this many cells inside the domain walls.
       kill_speed: particles faster than this [m/s] are dismissed (the thesis' removepoint).
+      colliders: static solids inside the domain, a tuple of `jaxflip.colliders.Collider`
+        (signed distance fields of this `dim`; hashable, so the config stays static).
+      collider_response: velocity response of particles pushed out of a collider:
+        "thesis" (default) - `v = -damper * v`, then no inward normal component;
+        "reflect" - as for the walls; "slip" - the inward normal component is removed and the
+        tangential part scaled by `1 - Params.friction`.
+      collider_faces: "fractional" - each face is weighted by its open area fraction in the
+        pressure solve (Batty et al. 2007); "binary" - cells whose centre is inside a collider
+        are solid (a voxelised collision field).
+      collider_margin: particles are pushed this many cells outside the colliders' surface.
     """
 
     dim: int
@@ -109,6 +121,10 @@ class Config:
     wall_response: str = "reflect"
     wall_margin: float = 1e-3
     kill_speed: float = 100.0
+    colliders: tuple = ()
+    collider_response: str = "thesis"
+    collider_faces: str = "fractional"
+    collider_margin: float = 0.01
 
     def __post_init__(self):
         dim = check_dim(self.dim)
@@ -154,6 +170,16 @@ class Config:
             self,
             "kill_speed",
             check_finite_number("kill_speed", self.kill_speed, low=0.0, low_open=True),
+        )
+        from jaxflip.colliders import check_colliders  # colliders imports this module
+
+        set_field(self, "colliders", check_colliders(self.colliders, dim))
+        check_choice("collider_response", self.collider_response, COLLIDER_RESPONSES)
+        check_choice("collider_faces", self.collider_faces, COLLIDER_FACES)
+        set_field(
+            self,
+            "collider_margin",
+            check_finite_number("collider_margin", self.collider_margin, low=0.0, high=0.5),
         )
 
     @property

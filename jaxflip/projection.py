@@ -8,11 +8,14 @@ divergence-free on fluid cells,
 with p = 0 on AIR cells (the free surface, Dirichlet) and no flux through solid faces
 (Neumann). Multiplying the Poisson equation by dx^2 gives the system
 
-    A p = b,   (A p)_c = sum over open faces f of c of (p_c - p_nb(f)),   b_c = -dx * sum_a du_a,
+    A p = b,   (A p)_c = sum over faces f of c of w_f (p_c - p_nb(f)),   b_c = -dx * sum_a d(w u)_a,
 
-where `du_a` is the difference of the two `a`-faces of cell c. On non-fluid cells A is the
-identity, so A is symmetric positive definite on a fixed-shape array (jax-cfd's trick) and
-is never assembled: `apply_pressure_operator` is the matrix.
+where `d(w u)_a` is the difference of the weighted velocities on the two `a`-faces of cell c
+and `w_f` is the face's open fraction: 1 on open faces, 0 on solid faces, in between on faces
+a collider cuts (Batty, Bertails & Bridson 2007: the weighted divergence sum_f w_f u_f is
+what must vanish, and the pressure gradient corrects every face with w_f > 0). On non-fluid
+cells A is the identity, so A is symmetric positive definite on a fixed-shape array
+(jax-cfd's trick) and is never assembled: `apply_pressure_operator` is the matrix.
 
 The solve is Jacobi-preconditioned conjugate gradients in a `lax.while_loop`, wrapped in
 `lax.custom_linear_solve(..., symmetric=True)`: reverse mode solves one more system with the
@@ -41,7 +44,8 @@ class PressureSystem:
     Attributes:
       fluid: [*shape] bool, cells where the Poisson equation is solved (FLUID cells that have
         at least one open face).
-      face_weight: tuple of d face arrays, 1 on open faces (flux may cross), 0 on solid faces.
+      face_weight: tuple of d face arrays, the open fraction of each face: 1 on open faces,
+        0 on solid faces (no flux), in (0, 1) on faces a collider cuts.
       diagonal: [*shape] diagonal of A on fluid cells (1 elsewhere).
     """
 
@@ -69,15 +73,30 @@ def cell_gradient(q: jnp.ndarray, axis: int) -> jnp.ndarray:
     return jnp.diff(_pad_axis(q, axis), axis=axis)
 
 
-def face_divergence(u: MACVelocity) -> jnp.ndarray:
-    """[*shape] sum over axes of the face-velocity differences: dx * div u [m/s]."""
+def face_divergence(u: MACVelocity, face_weight: tuple | None = None) -> jnp.ndarray:
+    """[*shape] sum over axes of the face-velocity differences: dx * div u [m/s]; with
+    `face_weight`, of the weighted velocities w * u (the flux through the open area)."""
+    if face_weight is not None:
+        u = tuple(w * c for w, c in zip(face_weight, u, strict=True))
     return sum(jnp.diff(c, axis=axis) for axis, c in enumerate(u))
 
 
-def make_pressure_system(fluid: jnp.ndarray, solid_face: tuple) -> PressureSystem:
-    """Build the operator for fluid cells `fluid` [*shape] bool and `solid_face` masks."""
+def make_pressure_system(
+    fluid: jnp.ndarray, solid_face: tuple, face_weight: tuple | None = None
+) -> PressureSystem:
+    """Build the operator for fluid cells `fluid` [*shape] bool and `solid_face` masks.
+
+    `face_weight` (optional, d face arrays in [0, 1], 0 where `solid_face`) gives fractional
+    open areas; by default every non-solid face is fully open.
+    """
     dtype = jnp.result_type(float)
-    face_weight = tuple((~s).astype(dtype) for s in solid_face)
+    if face_weight is None:
+        face_weight = tuple((~s).astype(dtype) for s in solid_face)
+    else:
+        face_weight = tuple(
+            jnp.where(s, 0.0, jnp.asarray(w, dtype))
+            for s, w in zip(solid_face, face_weight, strict=True)
+        )
     open_count = sum(
         w[tuple(slice(0, -1) if k == axis else slice(None) for k in range(fluid.ndim))]
         + w[tuple(slice(1, None) if k == axis else slice(None) for k in range(fluid.ndim))]
@@ -103,8 +122,9 @@ def apply_pressure_operator(p: jnp.ndarray, system: PressureSystem) -> jnp.ndarr
 
 
 def pressure_rhs(u: MACVelocity, system: PressureSystem, dx: float) -> jnp.ndarray:
-    """b = -dx^2 div u = -dx * (sum of face differences) on fluid cells, 0 elsewhere [m^2/s]."""
-    return jnp.where(system.fluid, -dx * face_divergence(u), 0.0)
+    """b = -dx^2 div(w u) = -dx * (sum of weighted face differences) on fluid cells, 0
+    elsewhere [m^2/s]."""
+    return jnp.where(system.fluid, -dx * face_divergence(u, system.face_weight), 0.0)
 
 
 def conjugate_gradient(matvec, b, precondition, tol: float, max_iter: int):
@@ -179,13 +199,19 @@ def solve_pressure(
 
 
 def project(
-    u: MACVelocity, fluid: jnp.ndarray, solid_face: tuple, config: Config
+    u: MACVelocity,
+    fluid: jnp.ndarray,
+    solid_face: tuple,
+    config: Config,
+    face_weight: tuple | None = None,
 ) -> tuple[MACVelocity, jnp.ndarray, SolveInfo]:
-    """Make `u` divergence-free on the fluid cells.
+    """Make `u` divergence-free on the fluid cells (the weighted divergence with fractional
+    `face_weight`).
 
     Args:
       u: MAC velocity [m/s] with solid faces already enforced.
       fluid: [*shape] bool fluid cells; solid_face: per-component solid face masks.
+      face_weight: optional open fractions per face (see `make_pressure_system`).
 
     Returns:
       u_new: projected MAC velocity [m/s] (solid faces unchanged);
@@ -193,17 +219,20 @@ def project(
       info: CG iterations and relative residual.
     """
     with jax.named_scope("project"):
-        system = make_pressure_system(fluid, solid_face)
+        system = make_pressure_system(fluid, solid_face, face_weight)
         b = pressure_rhs(u, system, config.dx)
         p, info = solve_pressure(b, system, config)
         p = jnp.where(system.fluid, p, 0.0)
         u_new = tuple(
-            c - w * cell_gradient(p, axis) / config.dx
+            jnp.where(w > 0, c - cell_gradient(p, axis) / config.dx, c)
             for axis, (c, w) in enumerate(zip(u, system.face_weight, strict=True))
         )
         return u_new, p, info
 
 
-def max_divergence(u: MACVelocity, fluid: jnp.ndarray) -> jnp.ndarray:
-    """[] max over fluid cells of |div u| * dx [m/s] (0 when there is no fluid)."""
-    return jnp.max(jnp.where(fluid, jnp.abs(face_divergence(u)), 0.0))
+def max_divergence(
+    u: MACVelocity, fluid: jnp.ndarray, face_weight: tuple | None = None
+) -> jnp.ndarray:
+    """[] max over fluid cells of |div u| * dx [m/s] (0 when there is no fluid); with
+    `face_weight`, of the weighted divergence the projection removes."""
+    return jnp.max(jnp.where(fluid, jnp.abs(face_divergence(u, face_weight)), 0.0))

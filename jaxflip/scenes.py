@@ -7,8 +7,12 @@
 Conventions shared by every scene: units are metres and seconds; y (axis 1) is up and
 gravity is 9.81 m/s^2 downward; the domain box starts at the origin; `resolution` is the
 number of cells along x, `dx = domain_size[0] / resolution`, and the other axes get
-`round(size / dx)` cells. Any `Config` field (cg_tol, preconditioner, cfl, ...) and any
-`Params` value (flip_ratio, group_accel, ...) can be given as a keyword.
+`round(size / dx)` cells. Any `Config` field (cg_tol, preconditioner, cfl, colliders, ...)
+and any `Params` value (flip_ratio, group_accel, ...) can be given as a keyword; no particle is
+seeded inside a collider.
+
+The thesis' collision scenes (`lighthouse`, `bridge`, `farm_house`, `beach`,
+`dam_break_plane`) are defined in `jaxflip.collider_scenes` and available here too.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflip import seeding
+from jaxflip import colliders, seeding
 from jaxflip.config import Config, check_dim, check_finite_number, check_int
 from jaxflip.state import Params, State, StepStats, make_params
 
@@ -141,6 +145,11 @@ def _build(
     dt = check_finite_number("dt", dt, low=0.0, low_open=True)
     config = Config(dim=dim, shape=shape, dx=dx, dt=dt, **config_opts)
     params = make_params(dim, **param_opts)
+    if config.colliders and x.shape[0]:
+        # No liquid is seeded inside a solid (nor closer to it than the push-out margin).
+        keep = colliders.evaluate(config.colliders, x) > config.collider_margin * dx
+        x, colour = x[keep], colour[keep]
+        v = None if v is None else np.asarray(v)[keep]
     if x.shape[0] == 0:
         raise ValueError(f"{name}: the fluid region holds no particles (is it too small?)")
     state = make_state(x, colour, capacity, v=v)
@@ -340,7 +349,25 @@ def _coords(name: str, value, dim: int) -> tuple[float, ...]:
     return tuple(check_finite_number(f"{name}[{a}]", c) for a, c in enumerate(coords))
 
 
-SCENES = {"dam_break": dam_break, "tank": tank, "blob": blob}
+# The thesis' collision scenes live in their own module (it uses the helpers above).
+from jaxflip.collider_scenes import (  # noqa: E402
+    beach,
+    bridge,
+    dam_break_plane,
+    farm_house,
+    lighthouse,
+)
+
+SCENES = {
+    "dam_break": dam_break,
+    "tank": tank,
+    "blob": blob,
+    "lighthouse": lighthouse,
+    "bridge": bridge,
+    "farm_house": farm_house,
+    "beach": beach,
+    "dam_break_plane": dam_break_plane,
+}
 
 
 def describe(params: Params) -> dict:

@@ -9,16 +9,21 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
  4. extrapolate     N layers of velocity into the air             (Particle to Field extrap.)
  4b. u_old = u      the FLIP reference field                     (Gas Match Field oldvel)
  5. enforce         zero normal velocity on solid faces           (Gas Enforce Boundary)
- 6. project         u <- u - grad p, div u = 0 (Jacobi PCG)       (Gas Project Non Divergent)
+ 6. project         u <- u - grad p, div(w u) = 0 (Jacobi PCG)    (Gas Project Non Divergent)
+                    w: open face fractions of the colliders (Batty et al. 2007)
  7. limit           clamp face velocities                         (Gas Limit)
     extrapolate + enforce again, so advection near the surface sees projected velocity
  8. g2p             v <- beta (v + du) + (1 - beta) u_new          (Gas Field to Particle)
  9. advect          x through u_new, RK2                          (Gas Linear Combination P)
-10. collide         walls push particles back in, damped response (POP Collision + wrangle)
+10. collide         walls push particles back in, colliders push   (POP Collision Detect +
+                    them out along the SDF gradient; damped        wrangle v = -0.7 v)
+                    response
 11. dismiss         escaped / too fast / non-finite -> not alive  (removepoint wrangle)
 
 `make_step(config)` binds the static configuration and returns a jitted, pure
-`step(state, params) -> state` that advances `config.dt`. When the fastest particle would
+`step(state, params) -> state` that advances `config.dt`. The solid geometry (domain walls,
+`config.colliders` as open face fractions and solid cells) is derived from the config on the
+host, once, by `boundary.make_geometry`. When the fastest particle would
 cross more than `config.cfl` cells in dt, the step takes `n = ceil(...)` equal substeps
 (at most `config.max_substeps`); the substep loop is a fixed-length `lax.scan` with a
 `lax.cond` skip, so it is jit-friendly and reverse-mode differentiable.
@@ -39,19 +44,23 @@ from jaxflip.config import Config
 from jaxflip.state import Params, State, StepStats, validate_params
 
 
-def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, solid_face):
+def _substep(x, v, alive, colour, params: Params, dt, config: Config, geometry):
     """Advance live particles by one substep `dt` [s]; see the module docstring.
 
     Args:
       x, v: [N, d]; alive: [N] bool; colour: [N, 3]; dt: [] s;
-      solid: [*shape] bool solid cells; solid_face: per-component solid face masks.
+      geometry: `boundary.SolidGeometry` as jax arrays (solid cells, face weights, solid
+        face masks).
 
     Returns: (x, v, alive, stats) with stats a `StepStats` for this substep.
     """
+    solid, face_weight, solid_face, cut = geometry
     layers = config.extrapolation_layers
     v = forces.apply_forces(v, colour, alive, params, dt)
     u, valid = transfer.p2g(x, v, alive, config)
     fluid = surface.mark_fluid(x, alive, solid, config)
+    if config.colliders and config.collider_faces == "fractional":
+        fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
     u, _ = extrapolate.extrapolate(u, valid, solid_face, layers)
     # The FLIP reference field is saved before the boundary is enforced (thesis order: copy
     # vel -> oldvel, then Gas Enforce Boundary): a particle resting on a wall then sees the
@@ -59,8 +68,8 @@ def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, sol
     u_old = u
     u = boundary.enforce_boundary(u, solid_face)
 
-    u_new, _, info = projection.project(u, fluid, solid_face, config)
-    divergence = projection.max_divergence(u_new, fluid)
+    u_new, _, info = projection.project(u, fluid, solid_face, config, face_weight)
+    divergence = projection.max_divergence(u_new, fluid, face_weight)
     u_new = boundary.limit_velocity(u_new, params.velocity_limit)
     # Faces next to fluid now hold projected velocity; refill the air layers from them.
     near_fluid = _faces_near(fluid, config)
@@ -72,6 +81,11 @@ def _substep(x, v, alive, colour, params: Params, dt, config: Config, solid, sol
     x_new, v_new = collide.collide_walls(
         x_new, v_new, alive, params.collision_damping, params.friction, config
     )
+    if config.colliders:
+        x_new, v_new = collide.collide_colliders(
+            x_new, v_new, alive, params.collision_damping, params.friction, config
+        )
+        x_new = collide.clamp_to_domain(x_new, alive, config)
     alive_new = dismiss.dismiss(x_new, v_new, alive, config)
 
     displacement2 = jnp.where(alive, jnp.sum((x_new - x) ** 2, axis=1), 0.0)
@@ -115,18 +129,31 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     return jnp.clip(n, 1, config.max_substeps).astype(jnp.int32)
 
 
-def step_pure(state: State, params: Params, config: Config, solid: np.ndarray) -> State:
-    """The un-jitted step: advance `state` by `config.dt` seconds (see `make_step`)."""
-    solid_face = boundary.solid_faces(solid, config)
-    solid = jnp.asarray(solid)
-    solid_face = tuple(jnp.asarray(s) for s in solid_face)
+def step_pure(
+    state: State,
+    params: Params,
+    config: Config,
+    solid: np.ndarray | boundary.SolidGeometry | None = None,
+) -> State:
+    """The un-jitted step: advance `state` by `config.dt` seconds (see `make_step`).
+
+    Args:
+      solid: extra solid cells [*shape] bool, or a ready `boundary.SolidGeometry`; the
+        walls and `config.colliders` are always included.
+    """
+    if not isinstance(solid, boundary.SolidGeometry):
+        solid = boundary.make_geometry(config, solid)
     dtype = state.x.dtype
+    geometry = (
+        jnp.asarray(solid.solid),
+        tuple(jnp.asarray(w, dtype) for w in solid.face_weight),
+        tuple(jnp.asarray(s) for s in solid.solid_face),
+        jnp.asarray(solid.cut),
+    )
 
     def one(carry, dt):
         x, v, alive = carry
-        x, v, alive, stats = _substep(
-            x, v, alive, state.colour, params, dt, config, solid, solid_face
-        )
+        x, v, alive, stats = _substep(x, v, alive, state.colour, params, dt, config, geometry)
         return (x, v, alive), stats
 
     carry = (state.x, state.v, state.alive)
@@ -176,21 +203,21 @@ def make_step(config: Config, *, solid: np.ndarray | None = None) -> StepFn:
     """Bind `config` (and optional static solid cells) into a jitted `step(state, params)`.
 
     Args:
-      config: the static `Config`.
-      solid: optional [*shape] bool array of solid cells (static colliders); the domain walls
-        are always solid.
+      config: the static `Config`; its `colliders` become solid faces (open fractions) on
+        the grid and push particles out after advection.
+      solid: optional [*shape] bool array of extra solid cells; the domain walls are always
+        solid.
 
     Returns: a `StepFn`: `step(state, params) -> state`, pure and jit-compiled. It advances
       `config.dt` seconds and records the step's diagnostics in `state.stats`.
     """
     if not isinstance(config, Config):
         raise ValueError(f"config must be a jaxflip.Config, got {type(config).__name__}")
-    if solid is None:
-        solid = np.zeros(config.shape, bool)
-    solid = np.asarray(solid, bool)
-    if solid.shape != config.shape:
-        raise ValueError(f"solid must have shape {config.shape}, got {solid.shape}")
-    return StepFn(config, solid)
+    if solid is not None:
+        solid = np.asarray(solid, bool)
+        if solid.shape != config.shape:
+            raise ValueError(f"solid must have shape {config.shape}, got {solid.shape}")
+    return StepFn(config, boundary.make_geometry(config, solid))
 
 
 class StepFn:
@@ -198,20 +225,25 @@ class StepFn:
 
     Attributes:
       config: the bound configuration.
-      solid: [*shape] bool static solid cells.
+      geometry: the static `boundary.SolidGeometry` (solid cells, open face fractions).
+      solid: [*shape] bool static solid cells (`geometry.solid`).
       trace_count: how many times the step has been traced (compiled); stays 1 across a
         rollout of any length with fixed shapes and dtypes.
     """
 
-    def __init__(self, config: Config, solid: np.ndarray):
+    def __init__(self, config: Config, geometry: boundary.SolidGeometry):
         self.config = config
-        self.solid = solid
+        self.geometry = geometry
         self.trace_count = 0
         self._jitted = jax.jit(self._traced_step)
 
+    @property
+    def solid(self) -> np.ndarray:
+        return self.geometry.solid
+
     def _traced_step(self, state: State, params: Params) -> State:
         self.trace_count += 1  # runs only while tracing: counts compilations
-        return step_pure(state, params, self.config, self.solid)
+        return step_pure(state, params, self.config, self.geometry)
 
     def __call__(self, state: State, params: Params) -> State:
         """Advance `state` by `config.dt`; params are validated first when concrete."""
