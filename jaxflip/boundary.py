@@ -9,10 +9,12 @@ Colliders (`Config.colliders`, signed distance fields) enter through `make_geome
 `make_step` on the host. With `Config.collider_faces == "fractional"` (default) every face
 gets the fraction of its area outside the solids (Batty, Bertails & Bridson 2007; Bridson
 2015 ch. 5): the pressure operator weights each face's flux by it, so liquid slides smoothly
-along sloped and curved walls instead of along voxel stairs. The fraction is the mean of a
-ramp `clip(phi / h, 0, 1)` over `k^(d-1)` sample points on the face (k = 8 in 2D, 4 in 3D,
-h = dx / k), so a face lying on a solid's surface is closed, and fractions below
-`MIN_FACE_FRACTION` are rounded to 0 (they only slow the solver down). With "binary", cells
+along sloped and curved walls instead of along voxel stairs. The face is split into
+`k^(d-1)` sub-faces of side h = dx / k (k = 8 in 2D, 4 in 3D); each contributes its open
+part `clip(1/2 + phi / (h |grad_t phi|_1), 0, 1)` from the SDF and its tangential gradient
+at the sub-face centre (exact for straight cuts in 2D), a sub-face parallel to the surface
+counts as open iff phi > 0 (a face lying on a solid's surface is closed), and fractions
+below `MIN_FACE_FRACTION` are rounded to 0 (they only slow the solver down). With "binary", cells
 whose centre is inside a solid are solid cells, as in the thesis' voxelised collision field.
 """
 
@@ -99,7 +101,7 @@ def collider_face_fractions(config: Config) -> tuple:
     colliders = config.colliders
     dim = config.dim
     k = FACE_SAMPLES[dim]
-    ramp = config.dx / k
+    h = config.dx / k  # side of the sub-face each sample stands for
     offsets = (np.arange(k) + 0.5) / k - 0.5  # sample positions across a face, in cells
     fractions = []
     for axis in range(dim):
@@ -109,11 +111,21 @@ def collider_face_fractions(config: Config) -> tuple:
         for sample in itertools.product(offsets, repeat=dim - 1):
             shift = np.zeros(dim)
             shift[tangential] = np.asarray(sample) * config.dx
-            phi = collider_sdf.evaluate(colliders, centres + shift)
-            total += np.clip(phi / ramp, 0.0, 1.0)
+            phi, grad = collider_sdf.evaluate(colliders, centres + shift, gradient=True)
+            total += _open_fraction(phi, np.abs(grad[..., tangential]).sum(axis=-1) * h)
         fraction = total / k ** (dim - 1)
         fractions.append(np.where(fraction < MIN_FACE_FRACTION, 0.0, fraction))
     return tuple(fractions)
+
+
+def _open_fraction(phi: np.ndarray, spread: np.ndarray) -> np.ndarray:
+    """Open part of a sub-face of the sample with signed distance `phi`, when phi changes by
+    `spread` across it: 1/2 + phi / spread, clipped (exact for a straight cut in 2D). A
+    sub-face parallel to the surface (spread ~ 0) is open iff phi > 0, so a face lying on a
+    solid's surface is closed."""
+    flat = spread < 1e-9 * np.maximum(np.abs(phi), 1.0)
+    safe = np.where(flat, 1.0, spread)
+    return np.where(flat, (phi > 0).astype(np.float64), np.clip(0.5 + phi / safe, 0.0, 1.0))
 
 
 def collider_cells(config: Config) -> np.ndarray:

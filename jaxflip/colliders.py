@@ -20,6 +20,7 @@ Gradients: every norm and square root is guarded with the double-`where` pattern
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import math
@@ -109,23 +110,26 @@ def polygon_area(vertices) -> float:
 
 
 def _polygon_sdf(p, vertices) -> jnp.ndarray:
-    """Exact signed distance from points `p` [..., 2] to a simple polygon (even-odd sign)."""
-    pu, pv = p[..., 0], p[..., 1]
-    d2 = None
-    inside = jnp.zeros(pu.shape, bool)
-    n = len(vertices)
-    for i in range(n):
-        (au, av), (bu, bv) = vertices[i], vertices[i - 1]
-        eu, ev = bu - au, bv - av
-        wu, wv = pu - au, pv - av
-        t = jnp.clip((wu * eu + wv * ev) / (eu * eu + ev * ev), 0.0, 1.0)
-        qu, qv = wu - eu * t, wv - ev * t
-        q2 = qu * qu + qv * qv
-        d2 = q2 if d2 is None else jnp.minimum(d2, q2)
-        above_a = pv >= av
-        below_b = pv < bv
-        left = eu * wv > ev * wu
-        inside = inside ^ ((above_a & below_b & left) | (~above_a & ~below_b & ~left))
+    """Exact signed distance from points `p` [..., 2] to a simple polygon (even-odd sign).
+
+    All edges at once: [..., E] distances to each edge segment, minimised, and the parity of
+    the edges a horizontal ray from p crosses."""
+    a = np.asarray(vertices, np.float64)  # [E, 2] edge starts
+    b = np.roll(a, 1, axis=0)  # edge ends (the previous vertex)
+    e = b - a
+    inv_e2 = 1.0 / np.sum(e * e, axis=1)
+    au, av, eu, ev = (jnp.asarray(c, p.dtype) for c in (a[:, 0], a[:, 1], e[:, 0], e[:, 1]))
+    bv = jnp.asarray(b[:, 1], p.dtype)
+    wu = p[..., 0, None] - au  # [..., E]
+    wv = p[..., 1, None] - av
+    t = jnp.clip((wu * eu + wv * ev) * jnp.asarray(inv_e2, p.dtype), 0.0, 1.0)
+    qu, qv = wu - eu * t, wv - ev * t
+    d2 = jnp.min(qu * qu + qv * qv, axis=-1)
+    above_a = p[..., 1, None] >= av
+    below_b = p[..., 1, None] < bv
+    left = eu * wv > ev * wu
+    flips = (above_a & below_b & left) | (~above_a & ~below_b & ~left)
+    inside = jnp.sum(flips.astype(jnp.int32), axis=-1) % 2 == 1
     distance = _safe_sqrt(d2)
     return jnp.where(inside, -distance, distance)
 
@@ -676,21 +680,39 @@ def sdf_and_normal(colliders: tuple, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.n
 _CHUNK = 1 << 16
 
 
-def evaluate(colliders: tuple, points, chunk: int = _CHUNK) -> np.ndarray:
-    """Host helper: the union SDF at `points` [..., d] (numpy), in fixed-size jitted chunks
-    (one compilation per collider set). Returns a numpy array of shape `points.shape[:-1]`."""
+@functools.lru_cache(maxsize=64)
+def _jitted_sdf(colliders: tuple, gradient: bool):
+    if gradient:
+        return jax.jit(lambda p: sdf_and_gradient(colliders, p))
+    return jax.jit(lambda p: sdf(colliders, p))
+
+
+def evaluate(colliders: tuple, points, chunk: int = _CHUNK, gradient: bool = False):
+    """Host helper: the union SDF at `points` [..., d] (numpy), in jitted chunks of a
+    power-of-two size (compiled once per collider set and size).
+
+    Returns: numpy array of shape `points.shape[:-1]`; with `gradient=True` also the SDF
+    gradient, shape `points.shape`.
+    """
     points = np.asarray(points)
     dim = points.shape[-1]
     flat = points.reshape(-1, dim)
     dtype = jnp.result_type(float)
-    fn = jax.jit(lambda p: sdf(colliders, p))
+    fn = _jitted_sdf(tuple(colliders), gradient)
     out = np.empty(flat.shape[0], np.float64)
-    size = min(chunk, max(flat.shape[0], 1))
+    grad = np.empty(flat.shape, np.float64) if gradient else None
+    size = min(chunk, 1 << max(10, (max(flat.shape[0], 1) - 1).bit_length()))
     for start in range(0, flat.shape[0], size):
         block = flat[start : start + size]
-        pad = size - block.shape[0]
-        if pad:
-            block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
-        values = np.asarray(fn(jnp.asarray(block, dtype)), np.float64)
-        out[start : start + size - pad] = values[: size - pad]
+        n = block.shape[0]
+        if n < size:
+            block = np.concatenate([block, np.repeat(block[-1:], size - n, axis=0)])
+        result = fn(jnp.asarray(block, dtype))
+        if gradient:
+            out[start : start + n] = np.asarray(result[0], np.float64)[:n]
+            grad[start : start + n] = np.asarray(result[1], np.float64)[:n]
+        else:
+            out[start : start + n] = np.asarray(result, np.float64)[:n]
+    if gradient:
+        return out.reshape(points.shape[:-1]), grad.reshape(points.shape)
     return out.reshape(points.shape[:-1])

@@ -9,14 +9,26 @@ where c is the particle's RGB colour and c_g the group's reference colour. With 
 sharpness this is the thesis' hard assignment; because it is smooth, gradients reach the
 group accelerations, the reference colours and the particle colours alike (jax-md's
 per-species parameters, made differentiable).
+
+The thesis' optional "liveliness" (an Attribute VOP adding Perlin noise to the surface and a
+Python SOP adding a sum of sine waves, after Max 1981) becomes a vertical body force on the
+particles at the free surface (`liveliness`): amplitude, frequency, phase and the noise share
+are `Params` leaves, so they are differentiable too. It is off by default (amplitude 0).
 """
 
 from __future__ import annotations
 
+import itertools
+import math
+
 import jax
 import jax.numpy as jnp
 
+from jaxflip import grid
+from jaxflip.config import Config
 from jaxflip.state import Params
+
+UP = 1
 
 
 def group_weights(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
@@ -45,3 +57,82 @@ def apply_forces(
     """
     a = accelerations(colour, params)
     return jnp.where(alive[:, None], v + dt * a, v)
+
+
+def surface_particles(
+    x: jnp.ndarray, alive: jnp.ndarray, fluid: jnp.ndarray, solid: jnp.ndarray, config: Config
+) -> jnp.ndarray:
+    """[N] bool: live particles in a fluid cell whose upper neighbour (along y) is air.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool; fluid, solid: [*shape] bool cells.
+    """
+    pad = [(0, 0)] * config.dim
+    pad[UP] = (0, 1)
+    above = tuple(slice(1, None) if k == UP else slice(None) for k in range(config.dim))
+    # The cell above the top row is the domain wall: not air.
+    air_above = jnp.pad(~fluid & ~solid, pad)[above]
+    surface = (fluid & air_above).reshape(-1)
+    return alive & surface[grid.cell_index(x, config)]
+
+
+_HASH = (127.1, 311.7, 74.7, 269.5)
+
+
+def _safe_sqrt(q):
+    ok = q > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, q, 1.0)), 0.0)
+
+
+def value_noise(q: jnp.ndarray) -> jnp.ndarray:
+    """Smooth value noise in [-1, 1] at points q [N, m] (lattice units): a pseudo-random value
+    per integer lattice node, blended with smoothstep weights (C^1, differentiable in q)."""
+    base = jnp.floor(q)
+    f = q - base
+    w = f * f * (3.0 - 2.0 * f)
+    total = 0.0
+    for corner in itertools.product((0.0, 1.0), repeat=q.shape[1]):
+        node = base + jnp.asarray(corner, q.dtype)
+        seed = sum(node[:, k] * _HASH[k] for k in range(q.shape[1]))
+        value = 2.0 * jnp.mod(jnp.sin(seed) * 43758.5453, 1.0) - 1.0
+        weight = math.prod(w[:, k] if c else 1.0 - w[:, k] for k, c in enumerate(corner))
+        total = total + weight * jax.lax.stop_gradient(value)
+    return total
+
+
+def liveliness(x: jnp.ndarray, t, params: Params) -> jnp.ndarray:
+    """[N] the liveliness pattern in [-1, 1] at positions x [N, d] and time t [s]:
+
+        s = (1 - noise) * mean_h sin(2 pi f h + phase - omega t)
+            + noise * value_noise(f h, (omega t + phase) / 2 pi),
+
+    h the horizontal coordinates, f = `liveliness_frequency` [1/m], omega = sqrt(|g| 2 pi f)
+    (deep-water waves travel at their own speed), noise = `liveliness_noise` in [0, 1].
+    """
+    dim = x.shape[1]
+    horizontal = [k for k in range(dim) if k != UP]
+    f = params.liveliness_frequency
+    phase = params.liveliness_phase
+    g = _safe_sqrt(jnp.sum(params.gravity * params.gravity))
+    omega = _safe_sqrt(g * 2 * jnp.pi * f)
+    waves = sum(jnp.sin(2 * jnp.pi * f * x[:, k] + phase - omega * t) for k in horizontal)
+    waves = waves / len(horizontal)
+    clock = jnp.broadcast_to((omega * t + phase) / (2 * jnp.pi), x[:, :1].shape)
+    lattice = jnp.concatenate([f * x[:, horizontal], clock], axis=1)
+    noise = params.liveliness_noise
+    return (1.0 - noise) * waves + noise * value_noise(lattice)
+
+
+def apply_liveliness(
+    v: jnp.ndarray, x: jnp.ndarray, surface: jnp.ndarray, t, params: Params, dt
+) -> jnp.ndarray:
+    """v_y += amplitude * s(x, t) * dt on surface particles (`liveliness`); a no-op at the
+    default amplitude 0.
+
+    Args:
+      v, x: [N, d]; surface: [N] bool from `surface_particles`; t: [] s; dt: [] s.
+    """
+    with jax.named_scope("liveliness"):
+        a = params.liveliness_amplitude * liveliness(x, t, params)
+        kick = jnp.where(surface, a * dt, 0.0)
+        return v.at[:, UP].add(kick)

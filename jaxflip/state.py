@@ -40,6 +40,11 @@ class Params:
       friction: [] in [0, 1], fraction of tangential speed removed on contact.
       velocity_limit: [] m/s > 0, the thesis' Gas Limit: each grid face velocity is clamped
         to [-limit, limit] after projection.
+      liveliness_amplitude: [] m/s^2 >= 0, strength of the thesis' surface "liveliness"
+        (noise plus sine waves as a vertical force on surface particles); 0 = off (default).
+      liveliness_frequency: [] 1/m > 0, spatial frequency of its waves and noise.
+      liveliness_phase: [] rad, phase of its waves (and offset of the noise).
+      liveliness_noise: [] in [0, 1], share of noise (vs sine waves) in the pattern.
     """
 
     gravity: jax.Array
@@ -50,6 +55,10 @@ class Params:
     collision_damping: jax.Array
     friction: jax.Array
     velocity_limit: jax.Array
+    liveliness_amplitude: jax.Array
+    liveliness_frequency: jax.Array
+    liveliness_phase: jax.Array
+    liveliness_noise: jax.Array
 
     @property
     def n_groups(self) -> int:
@@ -132,6 +141,10 @@ def make_params(
     collision_damping: float = 0.7,
     friction: float = 0.0,
     velocity_limit: float = 20.0,
+    liveliness_amplitude: float = 0.0,
+    liveliness_frequency: float = 2.0,
+    liveliness_phase: float = 0.0,
+    liveliness_noise: float = 0.5,
 ) -> Params:
     """Build `Params` in the default float dtype; `gravity` is the downward magnitude along y
     (or a full [d] vector). Values are validated like `validate_params`."""
@@ -151,6 +164,10 @@ def make_params(
         collision_damping=jnp.asarray(collision_damping, dtype),
         friction=jnp.asarray(friction, dtype),
         velocity_limit=jnp.asarray(velocity_limit, dtype),
+        liveliness_amplitude=jnp.asarray(liveliness_amplitude, dtype),
+        liveliness_frequency=jnp.asarray(liveliness_frequency, dtype),
+        liveliness_phase=jnp.asarray(liveliness_phase, dtype),
+        liveliness_noise=jnp.asarray(liveliness_noise, dtype),
     )
     validate_params(params, dim)
     return params
@@ -163,6 +180,10 @@ _SCALAR_RANGES = {
     "collision_damping": (0.0, 1.0, False),
     "friction": (0.0, 1.0, False),
     "velocity_limit": (0.0, None, True),
+    "liveliness_amplitude": (0.0, None, False),
+    "liveliness_frequency": (0.0, None, True),
+    "liveliness_phase": (None, None, False),
+    "liveliness_noise": (0.0, 1.0, False),
 }
 
 
@@ -181,6 +202,10 @@ def validate_params(params: Params, dim: int) -> None:
         "collision_damping": (),
         "friction": (),
         "velocity_limit": (),
+        "liveliness_amplitude": (),
+        "liveliness_frequency": (),
+        "liveliness_phase": (),
+        "liveliness_noise": (),
     }
     colours = np.asarray(params.group_colour)
     if colours.ndim != 2 or colours.shape[1] != 3 or colours.shape[0] < 1:

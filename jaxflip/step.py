@@ -4,6 +4,7 @@ A substep of length dt does (Zhu & Bridson 2005; Bridson, *Fluid Simulation for 
 Graphics*, 2nd ed. 2015; thesis ch. 4):
 
  1. forces          v += (g + sum_g w_g(colour) a_g) dt          (SOP solver "accel", 4.1.2-3)
+                    (+ optional surface liveliness, off by default)  (Attribute VOP noise, 4.2)
  2. p2g             particles -> MAC faces, hat kernel            (Gas Particle to Field)
  3. mark_fluid      cells holding particles are FLUID, else AIR   (Gas Particle to SDF)
  4. extrapolate     N layers of velocity into the air             (Particle to Field extrap.)
@@ -44,11 +45,12 @@ from jaxflip.config import Config
 from jaxflip.state import Params, State, StepStats, validate_params
 
 
-def _substep(x, v, alive, colour, params: Params, dt, config: Config, geometry):
-    """Advance live particles by one substep `dt` [s]; see the module docstring.
+def _substep(x, v, alive, colour, params: Params, t, dt, config: Config, geometry):
+    """Advance live particles by one substep `dt` [s] from time `t` [s]; see the module
+    docstring.
 
     Args:
-      x, v: [N, d]; alive: [N] bool; colour: [N, 3]; dt: [] s;
+      x, v: [N, d]; alive: [N] bool; colour: [N, 3]; t, dt: [] s;
       geometry: `boundary.SolidGeometry` as jax arrays (solid cells, face weights, solid
         face masks).
 
@@ -56,11 +58,15 @@ def _substep(x, v, alive, colour, params: Params, dt, config: Config, geometry):
     """
     solid, face_weight, solid_face, cut = geometry
     layers = config.extrapolation_layers
-    v = forces.apply_forces(v, colour, alive, params, dt)
-    u, valid = transfer.p2g(x, v, alive, config)
+    # Fluid cells depend on positions only, so they are marked first: the liveliness force
+    # acts on the particles at the free surface.
     fluid = surface.mark_fluid(x, alive, solid, config)
     if config.colliders and config.collider_faces == "fractional":
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
+    v = forces.apply_forces(v, colour, alive, params, dt)
+    at_surface = forces.surface_particles(x, alive, fluid, solid, config)
+    v = forces.apply_liveliness(v, x, at_surface, t, params, dt)
+    u, valid = transfer.p2g(x, v, alive, config)
     u, _ = extrapolate.extrapolate(u, valid, solid_face, layers)
     # The FLIP reference field is saved before the boundary is enforced (thesis order: copy
     # vel -> oldvel, then Gas Enforce Boundary): a particle resting on a wall then sees the
@@ -152,11 +158,11 @@ def step_pure(
     )
 
     def one(carry, dt):
-        x, v, alive = carry
-        x, v, alive, stats = _substep(x, v, alive, state.colour, params, dt, config, geometry)
-        return (x, v, alive), stats
+        x, v, alive, t = carry
+        x, v, alive, stats = _substep(x, v, alive, state.colour, params, t, dt, config, geometry)
+        return (x, v, alive, t + dt), stats
 
-    carry = (state.x, state.v, state.alive)
+    carry = (state.x, state.v, state.alive, state.t)
     if config.max_substeps == 1:
         carry, stats = one(carry, jnp.asarray(config.dt, dtype))
     else:
@@ -176,7 +182,7 @@ def step_pure(
             maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
         )
         stats = dataclasses.replace(stats, substeps=n)
-    x, v, alive = carry
+    x, v, alive, _ = carry
     return State(
         x=x,
         v=v,

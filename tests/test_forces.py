@@ -49,3 +49,68 @@ def test_dead_particles_are_not_accelerated():
         v, jnp.asarray([WATER_COLOUR] * 2), jnp.asarray([True, False]), params, 0.1
     )
     np.testing.assert_allclose(out, [[0.0, -0.981], [0.0, 0.0]])
+
+
+def test_liveliness_is_off_by_default_and_acts_only_on_surface_particles():
+    import jaxflip
+    from jaxflip import surface
+
+    scene = jaxflip.scenes.tank(dim=2, resolution=16, fill_height=0.5)
+    params = scene.params
+    assert float(params.liveliness_amplitude) == 0.0
+    x, v, alive = scene.state.x, scene.state.v, scene.state.alive
+    solid = jnp.zeros(scene.config.shape, bool)
+    fluid = surface.mark_fluid(x, alive, solid, scene.config)
+    top = forces.surface_particles(x, alive, fluid, solid, scene.config)
+    y = np.asarray(x)[:, 1]
+    # The surface particles are those in the top fluid row (y in [7/16, 8/16)).
+    np.testing.assert_array_equal(np.asarray(top), y >= 7 / 16)
+    off = forces.apply_liveliness(v, x, top, 0.3, params, 0.01)
+    np.testing.assert_array_equal(np.asarray(off), np.asarray(v))
+    on = forces.apply_liveliness(v, x, top, 0.3, params.replace(liveliness_amplitude=2.0), 0.01)
+    kick = np.asarray(on - v)
+    assert np.all(kick[:, 0] == 0) and np.all(kick[~np.asarray(top)] == 0)
+    assert np.any(kick[np.asarray(top), 1] > 0) and np.any(kick[np.asarray(top), 1] < 0)
+    assert np.all(np.abs(kick[:, 1]) <= 2.0 * 0.01 + 1e-12)  # |pattern| <= 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_liveliness_gradients_match_finite_differences(dim, rng):
+    params = make_params(
+        dim, liveliness_amplitude=1.5, liveliness_frequency=3.0, liveliness_phase=0.4,
+        liveliness_noise=0.3,
+    )  # fmt: skip
+    x = jnp.asarray(rng.uniform(0, 1, size=(200, dim)))
+    w = jnp.asarray(rng.normal(size=200))
+
+    def loss(p):
+        return jnp.sum(w * p.liveliness_amplitude * forces.liveliness(x, 0.7, p))
+
+    grad = jax.grad(loss)(params)
+    for name in ("liveliness_amplitude", "liveliness_frequency", "liveliness_phase",
+                 "liveliness_noise", "gravity"):  # fmt: skip
+        leaf = getattr(params, name)
+        analytic = np.asarray(getattr(grad, name))
+        assert np.all(np.isfinite(analytic)) and np.any(analytic != 0), name
+        for index in np.ndindex(leaf.shape):
+            if name == "gravity" and index[0] != 1:
+                continue  # only |g| enters (through the wave speed)
+            eps = 1e-6
+            bump = jnp.zeros(leaf.shape).at[index].set(eps)
+            plus = loss(params.replace(**{name: leaf + bump}))
+            minus = loss(params.replace(**{name: leaf - bump}))
+            np.testing.assert_allclose(analytic[index], (plus - minus) / (2 * eps), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "name, value, match",
+    [
+        ("liveliness_amplitude", -1.0, r"liveliness_amplitude must be >= 0.0, got"),
+        ("liveliness_frequency", 0.0, r"liveliness_frequency must be > 0.0, got"),
+        ("liveliness_noise", 1.5, r"liveliness_noise must be <= 1.0, got"),
+        ("liveliness_phase", np.nan, r"liveliness_phase must be finite"),
+    ],
+)
+def test_bad_liveliness_params(name, value, match):
+    with pytest.raises(ValueError, match=match):
+        make_params(2, **{name: value})

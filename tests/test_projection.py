@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxflip import boundary, grid, projection
+from jaxflip import boundary, colliders, grid, projection, transfer
 from jaxflip.config import Config
 
 
@@ -114,3 +114,66 @@ def test_cg_stops_at_the_iteration_cap():
     fluid = fluid.at[0, -1].set(False)  # one air cell: the system is non-singular
     _, _, info = projection.project(u, fluid, faces, config)
     assert int(info.iterations) == 3 and float(info.residual) > 1e-6
+
+
+def _flow_past_a_disc(n, faces):
+    """A rotation about the box centre, projected in a closed box holding a disc below the
+    centre: the flow must go around the disc."""
+    disc = colliders.Sphere((0.5, 0.3), 0.15)
+    config = Config(
+        dim=2, shape=(n, n), dx=1 / n, dt=0.01, cg_tol=1e-12, colliders=(disc,),
+        collider_faces=faces,
+    )  # fmt: skip
+    geometry = boundary.make_geometry(config)
+    fluid = jnp.asarray(~geometry.solid).at[0, -1].set(False)  # one air cell: p reference
+    centres = [grid.face_centres(config, a) for a in range(2)]
+    u = (jnp.asarray(0.5 - centres[0][..., 1]), jnp.asarray(centres[1][..., 0] - 0.5))
+    solid_face = tuple(jnp.asarray(s) for s in geometry.solid_face)
+    weight = tuple(jnp.asarray(w) for w in geometry.face_weight)
+    u = boundary.enforce_boundary(u, solid_face)
+    u_new, _, info = projection.project(u, fluid, solid_face, config, weight)
+    return config, disc, geometry, fluid, u_new, info
+
+
+@pytest.mark.parametrize("faces", ["fractional", "binary"])
+def test_projection_with_a_collider_leaves_no_flux_through_solid_faces(faces):
+    config, _, geometry, fluid, u_new, info = _flow_past_a_disc(32, faces)
+    assert float(info.residual) <= config.cg_tol
+    for c, s in zip(u_new, geometry.solid_face):
+        assert np.all(np.asarray(c)[s] == 0.0)  # zero normal velocity on every solid face
+    weighted = projection.max_divergence(u_new, fluid, geometry.face_weight)
+    speed = max(float(jnp.max(jnp.abs(c))) for c in u_new)
+    assert float(weighted) < 1e-9 * speed
+    if faces == "fractional":
+        assert any(np.any((w > 0) & (w < 1)) for w in geometry.face_weight)
+
+
+def test_fractional_faces_make_the_flow_follow_a_curved_wall():
+    """Normal / tangential speed just outside the disc (half a cell off its surface): smaller
+    with fractional face areas than with voxel faces, and shrinking with the cell size."""
+    ratios = {}
+    for faces in ("fractional", "binary"):
+        for n in (32, 64):
+            config, disc, _, _, u_new, _ = _flow_past_a_disc(n, faces)
+            theta = np.linspace(0, 2 * np.pi, 256, endpoint=False)
+            normal = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+            points = np.asarray(disc.centre) + (disc.radius + 0.5 * config.dx) * normal
+            v = np.asarray(transfer.sample_velocity(u_new, jnp.asarray(points), config))
+            v_n = np.abs(np.sum(v * normal, axis=1))
+            v_t = np.abs(v[:, 1] * normal[:, 0] - v[:, 0] * normal[:, 1])
+            ratios[faces, n] = v_n.mean() / v_t.mean()
+    assert ratios["fractional", 32] < 0.75 * ratios["binary", 32]
+    assert ratios["fractional", 64] < 0.75 * ratios["binary", 64]
+    assert ratios["fractional", 64] < 0.7 * ratios["fractional", 32]
+
+
+def test_fractional_pressure_operator_is_symmetric_positive_definite(rng):
+    config, _, geometry, fluid, _, _ = _flow_past_a_disc(16, "fractional")
+    system = projection.make_pressure_system(
+        fluid, tuple(jnp.asarray(s) for s in geometry.solid_face), geometry.face_weight
+    )
+    a, b = (jnp.asarray(rng.normal(size=config.shape)) for _ in range(2))
+    lhs = jnp.sum(projection.apply_pressure_operator(a, system) * b)
+    rhs = jnp.sum(a * projection.apply_pressure_operator(b, system))
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-12)
+    assert float(jnp.sum(a * projection.apply_pressure_operator(a, system))) > 0

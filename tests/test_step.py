@@ -152,3 +152,38 @@ def test_float32_is_the_default_outside_x64(tmp_path):
     )
     assert out.stdout.split() == ["float32", "float32", "float32"]
     assert jax.numpy.asarray(1.0).dtype == np.float64  # while this process runs in x64
+
+
+@pytest.mark.parametrize("dim, resolution", [(2, 32), (3, 12)])
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_a_tank_at_rest_with_a_submerged_solid_stays_at_rest(dim, resolution, shape):
+    from jaxflip import colliders
+
+    # Off the cell lattice, so the solid cuts cells and faces (fractional areas).
+    solid = {
+        "box": colliders.Box((0.31, 0.13, 0.33)[:dim], (0.68, 0.29, 0.66)[:dim]),
+        "sphere": colliders.Sphere((0.5, 0.22, 0.5)[:dim], 0.13),
+    }[shape]
+    height = 0.47
+    scene = jaxflip.scenes.tank(
+        dim=dim, resolution=resolution, fill_height=height, colliders=(solid,)
+    )
+    step = jaxflip.make_step(scene.config)
+    assert any(np.any((w > 0) & (w < 1)) for w in step.geometry.face_weight)
+    n_steps = round(2.0 / scene.config.dt)
+    final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps, every=n_steps // 8)
+    assert _speeds(frames).max() < 0.03 * np.sqrt(G * height)
+    assert int(final.n_alive) == scene.n_particles
+    y0 = float(np.mean(np.asarray(scene.state.x)[:, 1]))
+    assert abs(float(np.mean(np.asarray(final.x)[:, 1])) - y0) < 0.1 * scene.config.dx
+    assert colliders.evaluate((solid,), np.asarray(frames.x)).min() > 0
+
+
+def test_the_liveliness_force_stirs_a_tank_at_rest():
+    scene = jaxflip.scenes.tank(dim=2, resolution=16, fill_height=0.5, liveliness_amplitude=4.0)
+    step = jaxflip.make_step(scene.config)
+    n_steps = round(0.5 / scene.config.dt)
+    final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps, every=n_steps)
+    assert np.all(np.isfinite(np.asarray(final.x)))
+    assert 0.05 < _speeds(frames).max() < 2.0  # moving, far from exploding
+    assert int(final.n_alive) == scene.n_particles
