@@ -5,7 +5,7 @@ step = jaxflip.make_step(scene.config)          # pure, jitted: step(state, para
 final, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=200, every=10)
 """
 
-from jaxflip import scenes
+from jaxflip import colliders, scenes
 from jaxflip.config import Config
 from jaxflip.rollout import rollout
 from jaxflip.scenes import Scene
@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Config",
+    "colliders",
     "Params",
     "Scene",
     "State",

@@ -58,6 +58,8 @@ def _channel(dim: int, domain_size, column_size, default_domain, default_column)
 def _position(name: str, value, default, domain_size, dim: int) -> tuple[float, ...]:
     """Horizontal position (x in 2D, (x, z) in 3D) inside the domain."""
     n = dim - 1
+    if dim == 2 and isinstance(value, int | float) and not isinstance(value, bool):
+        value = (value,)
     position = default if value is None else _coords(name, value, n)
     horizontal = [0] + ([2] if dim == 3 else [])
     for i, axis in enumerate(horizontal):
@@ -361,7 +363,9 @@ def beach(
 
     Args:
       beach_height: ground height at x = 0 [m]; beach_slope: rise per metre along x.
-      bump_amplitude: [m] >= 0; bump_wavelength: [m] > 0.
+      bump_amplitude: [m] >= 0; bump_wavelength: [m] > 0. The 2D beach is the slice z = 0
+        of the 3D one, a crest line of its bumps, which is the channel middle when
+        domain_size[2] / 2 is a multiple of bump_wavelength (as for the defaults).
       Others: as `lighthouse` (the column is seeded above the ground only).
     """
     dim = check_dim(dim)
