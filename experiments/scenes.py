@@ -8,8 +8,9 @@ For each scene (lighthouse, bridge, farm house, beach, dam break on a plane): bu
 it frame by frame (one compiled `rollout` call per frame), write a GIF with the colliders in
 grey to `--out`, and record particles, steps, substeps, CG iterations, compile seconds and
 wall seconds per simulated second (steady state: the first frame, which compiles, is left
-out) in `scenes.md` and `scenes.json` there. Also checks the deepest particle inside a
-collider over the run (in cells; the tests require > -0.5).
+out) in `scenes.md` and `scenes.json` there, with the closest any particle came to a solid
+over the run (signed distance in cells, negative inside; the tests require > -0.5).
+`--resolution` counts cells along the 2 m channel; the 1 m plane scene gets half as many.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ def run_scene(name: str, dim: int, resolution: int, seconds: float, fps: int, ou
     from jaxflip import colliders, render
 
     tick = time.perf_counter()
+    # `resolution` is cells along the 2 m channel; the plane scene's box is 1 m long, so it
+    # gets half as many cells along x: the same cell size.
+    if name == "dam_break_plane":
+        resolution = max(4, resolution // 2)
     scene = jaxflip.scenes.SCENES[name](dim=dim, resolution=resolution)
     step = jaxflip.make_step(scene.config)
     setup_s = time.perf_counter() - tick
@@ -63,7 +68,7 @@ def run_scene(name: str, dim: int, resolution: int, seconds: float, fps: int, ou
     xs = np.stack([f.x for f in frames])
     alive = np.stack([f.alive for f in frames])
     phi = colliders.evaluate(config.colliders, xs)
-    deepest = float(np.min(np.where(alive, phi, np.inf))) / config.dx
+    closest = float(np.min(np.where(alive, phi, np.inf))) / config.dx
     steady = float(np.mean(wall[1:]))
     frame_seconds = steps_per_frame * config.dt
     path = os.path.join(out, f"{name}_{dim}d.gif")
@@ -90,7 +95,7 @@ def run_scene(name: str, dim: int, resolution: int, seconds: float, fps: int, ou
         "compile_s": wall[0] - steady,
         "wall_s": float(np.sum(wall)),
         "s_per_simulated_s": steady / frame_seconds,
-        "deepest_in_collider_cells": deepest,
+        "closest_to_collider_cells": closest,
         "gif": os.path.basename(path),
         "gif_kb": os.path.getsize(path) / 1024,
     }
@@ -109,8 +114,8 @@ def write_table(rows: list[dict], path: str, command: str) -> None:
         "machine and are noisy.",
         "",
         "| scene | dim | grid | collider | particles | alive at end | steps | substeps/step "
-        "| CG it./projection | compile s | s per simulated s | deepest in collider (cells) "
-        "| GIF |",
+        "| CG it./projection | compile s | s per simulated s | closest particle to a solid "
+        "(cells, < 0: inside) | GIF |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -118,7 +123,7 @@ def write_table(rows: list[dict], path: str, command: str) -> None:
             f"| {r['scene']} | {r['dim']}D | {r['grid']} | {r['collider']} | "
             f"{r['particles']:,} | {r['alive_at_end']:,} | {r['steps']} | "
             f"{r['mean_substeps']:.2f} | {r['mean_cg_iterations']:.0f} | {r['compile_s']:.1f} | "
-            f"{r['s_per_simulated_s']:.1f} | {r['deepest_in_collider_cells']:.3f} | "
+            f"{r['s_per_simulated_s']:.1f} | {r['closest_to_collider_cells']:+.4f} | "
             f"[{r['gif']}]({r['gif']}) ({r['gif_kb']:.0f} kB) |"
         )
     with open(path, "w") as f:
@@ -141,8 +146,8 @@ def main(argv=None) -> int:
         rows.append(row)
         print(
             f"{name}: {row['grid']} {row['particles']:,} particles, "
-            f"{row['s_per_simulated_s']:.1f} s per simulated s, deepest "
-            f"{row['deepest_in_collider_cells']:.3f} cells, {row['gif']} {row['gif_kb']:.0f} kB",
+            f"{row['s_per_simulated_s']:.1f} s per simulated s, closest to a solid "
+            f"{row['closest_to_collider_cells']:+.4f} cells, {row['gif']} {row['gif_kb']:.0f} kB",
             flush=True,
         )
     command = "python experiments/scenes.py " + " ".join(

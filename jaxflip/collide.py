@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxflip import colliders as collider_sdf
 from jaxflip.config import Config
@@ -93,26 +94,37 @@ def push_out(x: jnp.ndarray, alive: jnp.ndarray, colliders: tuple, margin) -> tu
 
     Each of the `PUSH_ITERATIONS` moves is the Newton step x += (margin - phi) g / |g|^2 on
     the points still short of the margin: the projection to the surface for an exact SDF
-    (|g| = 1), and quick to converge for sampled fields, whose |g| is not exactly 1.
+    (|g| = 1), and quick to converge for sampled fields, whose |g| is not exactly 1. When no
+    point is inside (most substeps of a calm scene) only the first SDF evaluation is paid:
+    the rest sits behind a `lax.cond`.
 
     Args:
       x: [N, d] positions [m]; alive: [N] bool (dead points never move).
 
     Returns: (x, hit, normal): new positions [N, d], which points were moved [N] bool, and
-      the unit outward normal g / |g| at the new positions [N, d].
+      the unit outward normal g / |g| at the new positions [N, d] (0 where not hit).
     """
-    phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
+    phi = collider_sdf.sdf(colliders, x)
     hit = alive & (phi < 0)
-    for _ in range(PUSH_ITERATIONS):
-        grad2 = jnp.sum(grad * grad, axis=1)
-        move = hit & (phi < margin) & (grad2 > 0)
-        safe = jnp.where(move, grad2, 1.0)
-        step = jnp.where(move, (margin - phi) / safe, 0.0)
-        x = x + step[:, None] * grad
+
+    def push(x):
         phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
-    norm2 = jnp.sum(grad * grad, axis=1, keepdims=True)
-    ok = norm2 > 0
-    normal = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)
+        for _ in range(PUSH_ITERATIONS):
+            grad2 = jnp.sum(grad * grad, axis=1)
+            move = hit & (phi < margin) & (grad2 > 0)
+            safe = jnp.where(move, grad2, 1.0)
+            step = jnp.where(move, (margin - phi) / safe, 0.0)
+            x = x + step[:, None] * grad
+            phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
+        norm2 = jnp.sum(grad * grad, axis=1, keepdims=True)
+        ok = hit[:, None] & (norm2 > 0)
+        normal = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)
+        return x, normal
+
+    def keep(x):
+        return x, jnp.zeros_like(x)
+
+    x, normal = lax.cond(jnp.any(hit), push, keep, x)
     return x, hit, normal
 
 
