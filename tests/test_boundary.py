@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxflip
 from jaxflip import boundary, colliders, grid
 from jaxflip.config import Config
 
@@ -82,6 +83,10 @@ def test_a_grid_aligned_box_closes_exactly_its_faces(dim):
     explicit = boundary.make_geometry(config, solid=inside)
     for a, b in zip(explicit.face_weight, binary.face_weight):
         np.testing.assert_array_equal(a, b)
+    step = jaxflip.make_step(config, solid=inside)  # extra solid cells, the old way
+    np.testing.assert_array_equal(step.solid, inside)
+    with pytest.raises(ValueError, match=r"solid must have shape"):
+        jaxflip.make_step(config, solid=inside[:-1])
     assert not fractional.cut.any()
 
 

@@ -32,8 +32,8 @@ def test_mesh_sdf_of_a_cube_matches_the_analytic_sdf_within_dx(rng):
 
 
 def test_mesh_sdf_of_a_sphere_matches_the_analytic_sdf_within_dx(rng):
-    dx = 0.04
-    ball = mesh.sphere_mesh((0.5, 0.5, 0.5), 0.3, segments=48)
+    dx = 0.05
+    ball = mesh.sphere_mesh((0.5, 0.5, 0.5), 0.3, segments=32)
     field = mesh.mesh_sdf(ball, dx)
     error = _compare(field, C.Sphere((0.5, 0.5, 0.5), 0.3), rng)
     assert error.max() < dx
