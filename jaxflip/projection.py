@@ -8,11 +8,15 @@ divergence-free on fluid cells,
 with p = 0 on AIR cells (the free surface, Dirichlet) and no flux through solid faces
 (Neumann). Multiplying the Poisson equation by dx^2 gives the system
 
-    A p = b,   (A p)_c = sum over open faces f of c of (p_c - p_nb(f)),   b_c = -dx * sum_a du_a,
+    A p = b,   (A p)_c = sum over faces f of c of c_f (p_c - p_nb(f)),   b_c = -dx * sum_a d(w u)_a,
 
-where `du_a` is the difference of the two `a`-faces of cell c. On non-fluid cells A is the
-identity, so A is symmetric positive definite on a fixed-shape array (jax-cfd's trick) and
-is never assembled: `apply_pressure_operator` is the matrix.
+where `d(w u)_a` is the difference of the weighted velocities on the two `a`-faces of cell c
+and `w_f` is the face's open fraction: 1 on open faces, 0 on solid faces, in between on faces
+a collider cuts (Batty, Bertails & Bridson 2007: the weighted divergence sum_f w_f u_f is
+what must vanish, and the pressure gradient corrects every face with w_f > 0). The face
+coefficient is c_f = w_f, times 1/theta on the free surface with the ghost-fluid method. On
+non-fluid cells A is the identity, so A is symmetric positive definite on a fixed-shape
+array (jax-cfd's trick) and is never assembled: `apply_pressure_operator` is the matrix.
 
 The solve is Jacobi-preconditioned conjugate gradients in a `lax.while_loop`, wrapped in
 `lax.custom_linear_solve(..., symmetric=True)`: reverse mode solves one more system with the
@@ -47,8 +51,10 @@ class PressureSystem:
       fluid: [*shape] bool, cells where the Poisson equation is solved (FLUID cells that have
         at least one open face).
       air: [*shape] bool, AIR cells (Dirichlet p = 0); cells neither fluid nor air are solid.
-      coefficient: tuple of d face arrays, the face coefficients of A: 0 on solid faces, 1 on
-        open faces, 1/theta on fluid-air faces with the ghost-fluid free surface.
+      face_weight: tuple of d face arrays, the open fraction of each face: 1 on open faces,
+        0 on solid faces (no flux), in (0, 1) on faces a collider cuts.
+      coefficient: tuple of d face arrays, the face coefficients of A: the open fraction,
+        times 1/theta on fluid-air faces with the ghost-fluid free surface.
       gradient_scale: tuple of d face arrays multiplying grad p in the velocity correction
         (1 on open faces, 1/theta on ghost-fluid surface faces, 0 on solid faces).
       diagonal: [*shape] diagonal of A on fluid cells (1 elsewhere).
@@ -56,6 +62,7 @@ class PressureSystem:
 
     fluid: jax.Array
     air: jax.Array
+    face_weight: tuple
     coefficient: tuple
     gradient_scale: tuple
     diagonal: jax.Array
@@ -80,8 +87,11 @@ def cell_gradient(q: jnp.ndarray, axis: int) -> jnp.ndarray:
     return jnp.diff(_pad_axis(q, axis), axis=axis)
 
 
-def face_divergence(u: MACVelocity) -> jnp.ndarray:
-    """[*shape] sum over axes of the face-velocity differences: dx * div u [m/s]."""
+def face_divergence(u: MACVelocity, face_weight: tuple | None = None) -> jnp.ndarray:
+    """[*shape] sum over axes of the face-velocity differences: dx * div u [m/s]; with
+    `face_weight`, of the weighted velocities w * u (the flux through the open area)."""
+    if face_weight is not None:
+        u = tuple(w * c for w, c in zip(face_weight, u, strict=True))
     return sum(jnp.diff(c, axis=axis) for axis, c in enumerate(u))
 
 
@@ -97,6 +107,7 @@ def _face_sum(weights: tuple, ndim: int) -> jnp.ndarray:
 def make_pressure_system(
     fluid: jnp.ndarray,
     solid_face: tuple | None = None,
+    face_weight: tuple | None = None,
     *,
     weights: tuple | None = None,
     air: jnp.ndarray | None = None,
@@ -106,15 +117,23 @@ def make_pressure_system(
 
     Args:
       fluid: [*shape] bool fluid cells.
-      solid_face: per-component bool solid face masks (gives 0/1 open-face weights), or
-      weights: per-component open-face weights in [0, 1] directly.
+      solid_face: per-component bool solid face masks (0/1 open-face weights by default).
+      face_weight: optional open fractions in [0, 1] per face (fractional faces cut by a
+        collider); forced to 0 on `solid_face`.
+      weights: the face coefficients directly (used for the coarse multigrid levels).
       air: [*shape] bool air cells (default: non-fluid cells with an open face).
       ghost_scale: per-component face factors 1/theta for the ghost-fluid surface
         (default 1: the binary free surface).
     """
     dtype = jnp.result_type(float)
     if weights is None:
-        weights = tuple((~s).astype(dtype) for s in solid_face)
+        if face_weight is None:
+            weights = tuple((~s).astype(dtype) for s in solid_face)
+        else:
+            weights = tuple(
+                jnp.where(s, 0.0, jnp.asarray(w, dtype))
+                for s, w in zip(solid_face, face_weight, strict=True)
+            )
     open_count = _face_sum(weights, fluid.ndim)
     # A fluid cell walled in on every side has an all-zero row; it takes no part in the solve.
     fluid = fluid & (open_count > 0)
@@ -131,6 +150,7 @@ def make_pressure_system(
     return PressureSystem(
         fluid=fluid,
         air=air,
+        face_weight=tuple(weights),
         coefficient=coefficient,
         gradient_scale=gradient_scale,
         diagonal=diagonal,
@@ -198,8 +218,9 @@ def apply_pressure_operator(p: jnp.ndarray, system: PressureSystem) -> jnp.ndarr
 
 
 def pressure_rhs(u: MACVelocity, system: PressureSystem, dx: float) -> jnp.ndarray:
-    """b = -dx^2 div u = -dx * (sum of face differences) on fluid cells, 0 elsewhere [m^2/s]."""
-    return jnp.where(system.fluid, -dx * face_divergence(u), 0.0)
+    """b = -dx^2 div(w u) = -dx * (sum of weighted face differences) on fluid cells, 0
+    elsewhere [m^2/s]."""
+    return jnp.where(system.fluid, -dx * face_divergence(u, system.face_weight), 0.0)
 
 
 def conjugate_gradient(matvec, b, precondition, tol: float, max_iter: int):
@@ -282,8 +303,10 @@ def project(
     fluid: jnp.ndarray,
     solid_face: tuple,
     config: Config,
+    *,
     phi: jnp.ndarray | None = None,
     divergence_target: jnp.ndarray | None = None,
+    face_weight: tuple | None = None,
 ) -> tuple[MACVelocity, jnp.ndarray, SolveInfo]:
     """Make `u` divergence-free on the fluid cells.
 
@@ -294,6 +317,7 @@ def project(
         places the p = 0 surface between cell centres (ghost fluid), else unused.
       divergence_target: optional [*shape] div u wanted after projection [1/s] (0 when
         omitted): positive values make crowded cells expand (volume correction).
+      face_weight: optional open fractions per face (see `make_pressure_system`).
 
     Returns:
       u_new: projected MAC velocity [m/s] (solid faces unchanged);
@@ -301,12 +325,14 @@ def project(
       info: CG iterations and relative residual.
     """
     with jax.named_scope("project"):
-        system = make_pressure_system(fluid, solid_face)
+        system = make_pressure_system(fluid, solid_face, face_weight)
         if config.free_surface == "ghost":
             if phi is None:
                 raise ValueError("the ghost-fluid free surface needs the liquid SDF phi")
             scale = ghost_fluid_scale(system.fluid, system.air, phi, config.ghost_theta_min)
-            system = make_pressure_system(fluid, solid_face, air=system.air, ghost_scale=scale)
+            system = make_pressure_system(
+                fluid, solid_face, face_weight, air=system.air, ghost_scale=scale
+            )
         b = pressure_rhs(u, system, config.dx)
         if divergence_target is not None:
             b = b + jnp.where(system.fluid, config.dx**2 * divergence_target, 0.0)
@@ -320,11 +346,17 @@ def project(
 
 
 def max_divergence(
-    u: MACVelocity, fluid: jnp.ndarray, target: jnp.ndarray | None = None, dx: float = 1.0
+    u: MACVelocity,
+    fluid: jnp.ndarray,
+    *,
+    target: jnp.ndarray | None = None,
+    dx: float = 1.0,
+    face_weight: tuple | None = None,
 ) -> jnp.ndarray:
-    """[] max over fluid cells of |div u - target| * dx [m/s] (0 when there is no fluid):
-    how far the projection is from the divergence it was asked for (0 by default)."""
-    error = face_divergence(u)
+    """[] max over fluid cells of |div(w u) - target| * dx [m/s] (0 when there is no
+    fluid): how far the projection is from the divergence it was asked for (0 by default);
+    with `face_weight`, of the weighted divergence the projection removes."""
+    error = face_divergence(u, face_weight)
     if target is not None:
         error = error - dx * target
     return jnp.max(jnp.where(fluid, jnp.abs(error), 0.0))

@@ -54,7 +54,6 @@ def reseed(x, v, affine, colour, alive, solid, step_index, config: Config):
         key = jax.random.fold_in(jax.random.PRNGKey(config.seed), step_index)
         key_remove, key_position = jax.random.split(key)
         cell = grid.cell_index(x, config)
-        counts = surface.particle_counts(x, alive, config).reshape(-1)
         # Decide on the hat-weighted density (in particles per cell): the raw count in one
         # cell swings with every particle crossing a face, the weighted one does not.
         density = surface.particle_density(x, alive, config).reshape(-1)

@@ -72,12 +72,14 @@ def _grad_and_loss(scene, state, n_steps):
 
 
 def _dam_break_thrown(dim):
-    """A dam break thrown down-left, with soft colour groups, distinct group accelerations
-    and an active velocity limit: every leaf but the wall response matters."""
+    """A dam break thrown down-left, with soft colour groups, distinct group accelerations,
+    an active velocity limit and the liveliness force: every leaf but the wall response
+    matters."""
     options = dict(
         cg_tol=1e-13,
         group_sharpness=3.0,
         velocity_limit=1.0,
+        liveliness_amplitude=2.0,  # the surface liveliness force on, so its leaves matter
         group_accel=np.array([[0.5, 0.2, 0.1][:dim], [-1.0, 2.0, 0.5][:dim]]),
     )
     scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 8, **options)
@@ -220,3 +222,43 @@ def test_the_pressure_gradient_is_one_adjoint_solve_not_backprop_through_cg():
     backward = jax.make_jaxpr(jax.grad(loss))(scene.params).jaxpr
     assert count(forward, "custom_linear_solve") == (1, 0)
     assert count(backward, "custom_linear_solve") == (2, 0)
+
+
+@pytest.mark.parametrize(
+    "response, names",
+    [
+        ("thesis", ("collision_damping",)),
+        ("reflect", ("collision_damping", "friction")),
+        ("slip", ("friction",)),
+    ],
+)
+def test_collider_damper_and_friction_gradients_match_finite_differences(response, names):
+    """A fast 2D blob thrown onto a disc and a box: particles that enter the solids are
+    pushed out and respond, so the rollout depends on the damper / friction (float64)."""
+    from jaxflip import colliders
+
+    shapes = (colliders.Sphere((0.55, 0.22), 0.12), colliders.Box((0.0, 0.0), (0.3, 0.2)))
+    scene = jaxflip.scenes.blob(
+        dim=2, resolution=16, centre=(0.5, 0.48), radius=0.12, velocity=(0.5, -6.0),
+        dt=1 / 60, max_substeps=1, advection="particle", colliders=shapes,
+        collider_response=response, friction=0.3, cg_tol=1e-13,
+    )  # fmt: skip
+    step = jaxflip.make_step(scene.config)
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=scene.state.x.shape))
+    n_steps = 6
+
+    def loss_and_frames(params):
+        final, frames = jaxflip.rollout(step, scene.state, params, n_steps=n_steps, every=1)
+        return jnp.sum(weights * final.x) + 0.1 * jnp.sum(weights * final.v), frames.x
+
+    (_, xs), grad = jax.jit(jax.value_and_grad(loss_and_frames, has_aux=True))(scene.params)
+    phi = colliders.evaluate(shapes, np.asarray(xs))
+    margin = scene.config.collider_margin * scene.config.dx
+    assert np.sum(np.abs(phi - margin) < 1e-9) > 10  # particles were pushed out
+
+    loss = jax.jit(lambda params: loss_and_frames(params)[0])
+    for name in names:
+        analytic = float(getattr(grad, name))
+        assert np.isfinite(analytic) and abs(analytic) > 0.1
+        fd = _central_difference(loss, scene.params, name, (), eps=1e-5)
+        np.testing.assert_allclose(analytic, fd, rtol=1e-6, err_msg=name)

@@ -53,7 +53,7 @@ def test_ghost_fluid_keeps_a_flat_hydrostatic_layer_at_rest(dim):
     u = [jnp.zeros(grid.face_shape(config.shape, a)) for a in range(dim)]
     u[1] = u[1] - 9.81 * config.dt
     u = boundary.enforce_boundary(tuple(u), faces)
-    u_new, p, _ = projection.project(u, fluid, faces, config, phi)
+    u_new, p, _ = projection.project(u, fluid, faces, config, phi=phi)
     near = np.asarray(jnp.pad(fluid, [(0, 0), (1, 1)] + [(0, 0)] * (dim - 2)))
     near = near[:, :-1] | near[:, 1:]  # y-faces touching a fluid cell
     np.testing.assert_allclose(np.asarray(u_new[1])[near], 0.0, atol=1e-10)
@@ -82,7 +82,7 @@ def test_ghost_fluid_operator_stays_symmetric_and_gradients_flow_to_phi(rng):
     )
 
     def loss(shift):
-        u_new, _, _ = projection.project(u, fluid, faces, config, phi0 + shift)
+        u_new, _, _ = projection.project(u, fluid, faces, config, phi=phi0 + shift)
         return jnp.sum(u_new[1] ** 2)
 
     eps = 1e-6

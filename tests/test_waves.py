@@ -8,8 +8,9 @@ from jaxflip import analysis
 
 
 def _measured_frequency(resolution, **options):
-    scene = jaxflip.scenes.standing_wave(dim=2, resolution=resolution, depth=0.5,
-                                         amplitude=0.02, **options)
+    scene = jaxflip.scenes.standing_wave(
+        dim=2, resolution=resolution, depth=0.5, amplitude=0.02, **options
+    )
     step = jaxflip.make_step(scene.config)
     n = round(3.0 / scene.config.dt)
     _, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=n, every=1)
