@@ -2,11 +2,16 @@
 
     python experiments/benchmark.py                 # 2D 64^2, 128^2, 256^2 and 3D 32^3, 64^3
     python experiments/benchmark.py --sizes 2:64 3:32 --steps 30 --json
+    python experiments/benchmark.py --compare phiflow   # side by side with PhiFlow's FLIP
 
 Each case runs in its own subprocess so its peak memory (max resident set size) is its own.
 Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
 and `--warmup` steps, particle-steps per second, compile seconds (first call), mean CG
 iterations per projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
+
+`--compare phiflow` runs jaxflip and PhiFlow's FLIP on the same dam break instead, in one
+process (see `compare_phiflow.py`, which takes its own options: `--compare phiflow --help`)
+and writes experiments/results/compare_phiflow.md. It needs `pip install -e ".[bench]"`.
 """
 
 from __future__ import annotations
@@ -94,7 +99,21 @@ def markdown(rows: list[dict], args) -> str:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--compare" or a.startswith("--compare=") for a in argv):
+        first = argparse.ArgumentParser(add_help=False)
+        first.add_argument("--compare", choices=["phiflow"], required=True)
+        _, rest = first.parse_known_args(argv)
+        sys.path.insert(0, HERE)
+        import compare_phiflow
+
+        return compare_phiflow.main(rest, command=argv)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--compare",
+        choices=["phiflow"],
+        help="compare with another simulator instead (options: --compare phiflow --help)",
+    )
     parser.add_argument(
         "--sizes", nargs="+", default=list(DEFAULT_SIZES), help="cases as DIM:RESOLUTION"
     )

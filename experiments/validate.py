@@ -1,0 +1,825 @@
+"""Validation report: jaxflip against experiment, theory and its own invariants.
+
+    python experiments/validate.py                 # full report, ~10-15 min on 2 cores
+    python experiments/validate.py --quick         # coarse grids, short runs, ~1-2 min
+    python experiments/validate.py --only dam_break standing_wave --out /tmp/v
+
+Checks, each with a pass/fail threshold written into the report:
+
+- dam_break: 2D collapse of a water column a wide and 2a high (a = 2.25 in) in a closed box
+  6a long; the surge front Z = x/a against T = t sqrt(2g/a) compared with Martin & Moyce
+  (1952), at two resolutions (three in the full run);
+- tank: a tank at rest; spurious particle speeds relative to sqrt(g H);
+- volume: a long sloshing dam break, particle count and occupied-cell volume, with and
+  without volume correction + reseeding; the divergence left after projection;
+- standing_wave: the frequency of a standing wave against linear theory
+  (omega^2 = g k tanh(k h)), binary vs ghost-fluid free surface, FLIP / PIC / APIC, with
+  the fitted damping and the energy left after four periods (FLIP vs PIC energy decay).
+
+Writes `validation.md`, `validation.json` and `validation_*.png` into `--out`
+(default experiments/results).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.path.join(HERE, "data", "martin_moyce_1952.csv")
+G = 9.81
+CHECKS = ("dam_break", "tank", "volume", "standing_wave")
+
+# Thresholds (fixed before the results were looked at; see the report for the reasoning).
+FRONT_MEAN_ERROR = 0.10  # mean |Z_sim - Z_exp| / Z_exp over the tabulated points
+TANK_RMS = 1e-3  # RMS particle speed / sqrt(g H), at rest
+TANK_MAX = 1e-2  # max particle speed / sqrt(g H), at rest
+VOLUME_DRIFT = 0.03  # |occupied volume / initial - 1| at the end of the sloshing run
+PARTICLE_LOSS = 1e-3  # particles lost without reseeding, fraction
+DIVERGENCE = 1e-4  # max |div u| dx after projection / sqrt(g H)
+FREQUENCY_ERROR = 0.05  # |omega / omega_linear - 1|
+DAMPING_RATIO = 0.01  # fitted zeta = gamma / omega (amplitude loses 6 % per period)
+ENERGY_LEFT = 0.5  # wave energy left after four periods, fraction
+
+
+def load_martin_moyce(source: str = "table2"):
+    """(T, Z) arrays of the transcribed Martin & Moyce (1952) n^2 = 2 data (see the CSV)."""
+    import numpy as np
+
+    rows = []
+    with open(DATA) as f:
+        for line in f:
+            if line.startswith("#") or line.startswith("source") or not line.strip():
+                continue
+            name, t, z = line.strip().split(",")
+            if name == source:
+                rows.append((float(t), float(z)))
+    data = np.asarray(rows)
+    return data[:, 0], data[:, 1]
+
+
+def front_errors(t_sim, z_sim, t_exp, z_exp) -> dict:
+    """Relative errors of a simulated front Z(T) (interpolated) at the experimental times."""
+    import numpy as np
+
+    z = np.interp(t_exp, t_sim, z_sim)
+    rel = (z - z_exp) / z_exp
+    return {
+        "mean_abs": float(np.mean(np.abs(rel))),
+        "max_abs": float(np.max(np.abs(rel))),
+        "mean_signed": float(np.mean(rel)),
+        "z_at_exp": z.tolist(),
+    }
+
+
+def best_time_shift(t_sim, z_sim, t_exp, z_exp) -> tuple[float, float]:
+    """The delay dT that best aligns the simulated front with the experiment (least squares
+    over a 0.01 grid in [0, 1]) and the mean relative error after shifting."""
+    import numpy as np
+
+    best = (0.0, math.inf)
+    for shift in np.arange(0.0, 1.0001, 0.01):
+        z = np.interp(t_exp - shift, t_sim, z_sim)
+        err = float(np.mean(((z - z_exp) / z_exp) ** 2))
+        if err < best[1]:
+            best = (float(shift), err)
+    shift = best[0]
+    z = np.interp(t_exp - shift, t_sim, z_sim)
+    return shift, float(np.mean(np.abs((z - z_exp) / z_exp)))
+
+
+def simulate(scene, n_steps: int, every: int, measure) -> tuple[dict, dict]:
+    """Run `n_steps` steps, calling `measure(state)` (-> dict) at t = 0 and every `every`
+    steps. Returns (series: name -> list, including "t"; totals: per-step maxima of the
+    solver statistics and the wall time)."""
+    import jax
+    import numpy as np
+
+    import jaxflip
+
+    step = jaxflip.make_step(scene.config)
+    state = scene.state
+    series: dict = {"t": [0.0]}
+    for k, v in measure(state).items():
+        series[k] = [v]
+    divergence, iterations, residual, substeps = 0.0, 0, 0.0, 0
+    tick = time.perf_counter()
+    for i in range(1, n_steps + 1):
+        state = step(state, scene.params)
+        stats = jax.device_get(state.stats)
+        divergence = max(divergence, float(stats.divergence))
+        iterations = max(iterations, int(stats.cg_iterations))
+        residual = max(residual, float(stats.cg_residual))
+        substeps = max(substeps, int(stats.substeps))
+        if i % every == 0 or i == n_steps:
+            series["t"].append(float(state.t))
+            for k, v in measure(state).items():
+                series[k].append(v)
+    if not np.all(np.isfinite(np.asarray(state.x))):
+        raise FloatingPointError("non-finite particle positions")
+    totals = {
+        "max_divergence": divergence,
+        "max_cg_iterations": iterations,
+        "max_cg_residual": residual,
+        "max_substeps": substeps,
+        "wall_s": time.perf_counter() - tick,
+        "particles": scene.n_particles,
+        "grid": "x".join(map(str, scene.config.shape)),
+        "dt": scene.config.dt,
+    }
+    return series, totals
+
+
+def check_dam_break(sizes, out_dir) -> dict:
+    """Surge front against Martin & Moyce (1952), n^2 = 2."""
+    import numpy as np
+
+    import jaxflip
+    from jaxflip import analysis
+
+    a = 0.05715  # m, the experiment's 2.25 in column
+    t_scale = math.sqrt(2 * G / a)
+    t_end = 3.6 / t_scale
+    t_exp, z_exp = load_martin_moyce("table2")
+    t_fig, z_fig = load_martin_moyce("fig3")
+    runs = []
+    for cells in sizes:
+        scene = jaxflip.scenes.dam_break(
+            dim=2,
+            resolution=6 * cells,
+            domain_size=(6 * a, 2.5 * a),
+            column_size=(a, 2 * a),
+        )
+        dx = scene.config.dx
+        n_steps = math.ceil(t_end / scene.config.dt)
+
+        def measure(state, dx=dx):
+            return {"front": analysis.surge_front(state.x, state.alive, dx=dx)}
+
+        series, totals = simulate(scene, n_steps, 1, measure)
+        t = np.asarray(series["t"]) * t_scale
+        z = np.asarray(series["front"]) / a
+        errors = front_errors(t, z, t_exp, z_exp)
+        shift, shifted = best_time_shift(t, z, t_exp, z_exp)
+        runs.append(
+            {
+                "cells_per_a": cells,
+                **totals,
+                **errors,
+                "best_shift_T": shift,
+                "shifted_mean_abs": shifted,
+                "T": t.tolist(),
+                "Z": z.tolist(),
+                "pass": errors["mean_abs"] <= FRONT_MEAN_ERROR,
+            }
+        )
+        print(
+            f"dam_break a/dx={cells}: mean |err| {errors['mean_abs']:.1%}, max "
+            f"{errors['max_abs']:.1%}, best shift dT={shift:.2f} -> {shifted:.1%} "
+            f"({totals['wall_s']:.0f} s)",
+            flush=True,
+        )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for run in runs:
+        ax.plot(run["T"], run["Z"], label=f"jaxflip, a = {run['cells_per_a']} cells")
+    ax.plot(t_exp, z_exp, "ko", label="Martin & Moyce 1952, Table 2 (transcribed)")
+    ax.plot(t_fig, z_fig, "k^", mfc="none", label="Martin & Moyce 1952, Fig. 3 (digitised)")
+    ax.set_xlabel("T = t sqrt(2g/a)")
+    ax.set_ylabel("Z = x / a (surge front)")
+    ax.set_xlim(0, 3.6)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "validation_dam_break.png"), dpi=120)
+    plt.close(fig)
+    return {"a": a, "runs": runs, "T_exp": t_exp.tolist(), "Z_exp": z_exp.tolist()}
+
+
+def check_tank(resolution: int, seconds: float, out_dir) -> dict:
+    """Tanks at rest: particle speeds relative to sqrt(g H), for a fill height on a cell
+    boundary and two that cut the top cells, binary and ghost-fluid surfaces."""
+    import numpy as np
+
+    import jaxflip
+    from jaxflip import analysis
+
+    dx = 1.0 / resolution
+    runs = []
+    for fraction in (0.0, 0.3, 0.6):
+        depth = 0.5 + fraction * dx
+        for surface in ("binary", "ghost"):
+            scene = jaxflip.scenes.tank(
+                dim=2, resolution=resolution, fill_height=depth, free_surface=surface
+            )
+            n_steps = math.ceil(seconds / scene.config.dt)
+
+            def measure(state):
+                s = analysis.speeds(state.v, state.alive)
+                return {"max": float(s.max()), "rms": float(np.sqrt(np.mean(s**2)))}
+
+            series, totals = simulate(scene, n_steps, max(1, n_steps // 200), measure)
+            scale = math.sqrt(G * depth)
+            t = np.asarray(series["t"])
+            late = t >= 0.5 * seconds
+            run = {
+                **totals,
+                "depth": depth,
+                "top_cell_fraction": fraction,
+                "surface": surface,
+                "rms": float(np.max(np.asarray(series["rms"])[late])) / scale,
+                "max": float(np.max(np.asarray(series["max"])[late])) / scale,
+                "max_all": float(np.max(series["max"])) / scale,
+                "t": t.tolist(),
+                "max_series": (np.asarray(series["max"]) / scale).tolist(),
+            }
+            run["pass"] = run["rms"] <= TANK_RMS and run["max"] <= TANK_MAX
+            runs.append(run)
+            print(
+                f"tank {resolution} depth {depth:.4f} {surface}: rms {run['rms']:.2e}, max "
+                f"{run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
+                flush=True,
+            )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for run in runs:
+        ls = "-" if run["surface"] == "binary" else "--"
+        ax.semilogy(
+            run["t"],
+            np.maximum(run["max_series"], 1e-9),
+            ls,
+            color=f"C{int(round(run['top_cell_fraction'] * 10 / 3))}",
+            lw=1,
+            label=f"H = 0.5 m + {run['top_cell_fraction']:.1f} dx, {run['surface']}",
+        )
+    ax.axhline(TANK_MAX, color="k", ls=":", lw=1, label="threshold (max)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("max particle speed / sqrt(g H)")
+    ax.set_title(f"tank at rest, {resolution}^2")
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "validation_tank.png"), dpi=120)
+    plt.close(fig)
+    return {"resolution": resolution, "seconds": seconds, "runs": runs}
+
+
+def check_volume(resolution: int, seconds: float, out_dir) -> dict:
+    """A long sloshing dam break: particle count, occupied-cell volume, divergence."""
+    import numpy as np
+
+    import jaxflip
+    from jaxflip import analysis
+
+    variants = {
+        "plain": {},
+        "volume_correction=0.2, reseed_every=1": {"volume_correction": 0.2, "reseed_every": 1},
+    }
+    runs = {}
+    height = 0.6
+    scale = math.sqrt(G * height)
+    for name, options in variants.items():
+        scene = jaxflip.scenes.dam_break(dim=2, resolution=resolution, **options)
+        n_steps = math.ceil(seconds / scene.config.dt)
+
+        def measure(state, config=scene.config):
+            return {
+                "particles": int(state.n_alive),
+                "cells": analysis.occupied_cells(state.x, state.alive, config),
+            }
+
+        series, totals = simulate(scene, n_steps, max(1, n_steps // 200), measure)
+        cells = np.asarray(series["cells"], float)
+        particles = np.asarray(series["particles"], float)
+        drift = cells / cells[0] - 1.0
+        run = {
+            **totals,
+            "options": options,
+            "volume_end": float(drift[-1]),
+            "volume_min": float(drift.min()),
+            "volume_max": float(drift.max()),
+            "particles_end": float(particles[-1] / particles[0] - 1.0),
+            "divergence_rel": totals["max_divergence"] / scale,
+            "series": {k: list(v) for k, v in series.items()},
+        }
+        run["volume_pass"] = abs(run["volume_end"]) <= VOLUME_DRIFT
+        run["divergence_pass"] = run["divergence_rel"] <= DIVERGENCE
+        if not options.get("reseed_every"):
+            run["particles_pass"] = -run["particles_end"] <= PARTICLE_LOSS
+        runs[name] = run
+        print(
+            f"volume [{name}]: end {run['volume_end']:+.1%} (min {run['volume_min']:+.1%}), "
+            f"particles {run['particles_end']:+.2%}, div {run['divergence_rel']:.1e} "
+            f"({totals['wall_s']:.0f} s)",
+            flush=True,
+        )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, run in runs.items():
+        t = np.asarray(run["series"]["t"])
+        c = np.asarray(run["series"]["cells"], float)
+        p = np.asarray(run["series"]["particles"], float)
+        axes[0].plot(t, 100 * (c / c[0] - 1), label=name)
+        axes[1].plot(t, 100 * (p / p[0] - 1), label=name)
+    for ax, label in zip(axes, ("occupied-cell volume change [%]", "particle count change [%]")):
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].axhspan(-100 * VOLUME_DRIFT, 100 * VOLUME_DRIFT, color="g", alpha=0.08)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"sloshing dam break, {resolution}^2, {seconds:g} s")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "validation_volume.png"), dpi=120)
+    plt.close(fig)
+    return {"resolution": resolution, "seconds": seconds, "height": height, "runs": runs}
+
+
+def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> dict:
+    """Standing-wave frequency and damping against linear theory; FLIP vs PIC vs APIC."""
+    import numpy as np
+
+    import jaxflip
+    from jaxflip import analysis
+
+    depth, amplitude, length = 0.5, 0.02, 1.0
+    omega_lin = jaxflip.scenes.wave_frequency(depth, 1, length)
+    period = 2 * math.pi / omega_lin
+    variants = {
+        "FLIP": {"flip_ratio": 0.95},
+        "PIC": {"flip_ratio": 0.0},
+        "APIC": {"transfer": "apic"},
+    }
+    runs = []
+    for resolution in resolutions:
+        for surface in ("binary", "ghost"):
+            for name, options in variants.items():
+                if resolution != resolutions[0] and (name, surface) not in fine_variants:
+                    continue
+                scene = jaxflip.scenes.standing_wave(
+                    dim=2,
+                    resolution=resolution,
+                    depth=depth,
+                    amplitude=amplitude,
+                    free_surface=surface,
+                    **options,
+                )
+                n_steps = math.ceil(periods * period / scene.config.dt)
+
+                def measure(state):
+                    return {
+                        "amplitude": analysis.mode_amplitude(
+                            state.x, state.alive, length=length, depth=depth
+                        ),
+                        "kinetic": analysis.kinetic_energy(state.v, state.alive),
+                    }
+
+                series, totals = simulate(scene, n_steps, 1, measure)
+                t = np.asarray(series["t"])
+                fit = analysis.fit_damped_cosine(
+                    t,
+                    np.asarray(series["amplitude"]),
+                    omega_range=(0.5 * omega_lin, 1.5 * omega_lin),
+                )
+                kinetic = np.asarray(series["kinetic"])
+                first = kinetic[t <= period].mean()
+                last = kinetic[t >= t[-1] - period].mean()
+                energy_left = math.exp(-2 * fit.damping * 4 * period)
+                run = {
+                    "resolution": resolution,
+                    "surface": surface,
+                    "transfer": name,
+                    **totals,
+                    "omega": fit.omega,
+                    "omega_error": fit.omega / omega_lin - 1.0,
+                    "damping": fit.damping,
+                    "damping_ratio": fit.damping_ratio,
+                    "fit_amplitude": fit.amplitude,
+                    "fit_rms": fit.rms_residual,
+                    "energy_left_4_periods": energy_left,
+                    "kinetic_last_over_first": float(last / first),
+                    "t": t.tolist(),
+                    "amplitude": series["amplitude"],
+                    "kinetic": series["kinetic"],
+                }
+                run["frequency_pass"] = abs(run["omega_error"]) <= FREQUENCY_ERROR
+                run["damping_pass"] = run["damping_ratio"] <= DAMPING_RATIO
+                run["energy_pass"] = energy_left >= ENERGY_LEFT
+                runs.append(run)
+                print(
+                    f"standing_wave {resolution} {surface:6} {name:4}: omega "
+                    f"{run['omega_error']:+.1%}, zeta {run['damping_ratio']:.4f}, energy "
+                    f"left {energy_left:.2f} ({totals['wall_s']:.0f} s)",
+                    flush=True,
+                )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base = [r for r in runs if r["resolution"] == resolutions[0]]
+    colour = {"FLIP": "C0", "PIC": "C1", "APIC": "C2"}
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    t_lin = np.linspace(0, periods * period, 600)
+    axes[0].plot(t_lin, amplitude * np.cos(omega_lin * t_lin), "k:", lw=1.2, label="linear")
+    for r in base:
+        if r["surface"] == "ghost" or r["transfer"] == "FLIP":
+            ls = "-" if r["surface"] == "ghost" else "--"
+            axes[0].plot(
+                r["t"],
+                r["amplitude"],
+                ls,
+                color=colour[r["transfer"]],
+                lw=1,
+                label=f"{r['transfer']} {r['surface']}",
+            )
+    axes[0].set_ylabel("mode amplitude [m]")
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[0].grid(alpha=0.3)
+    for r in base:
+        if r["surface"] == "ghost":
+            axes[1].plot(
+                r["t"],
+                r["kinetic"],
+                color=colour[r["transfer"]],
+                lw=1,
+                label=f"{r['transfer']} ghost",
+            )
+    axes[1].set_xlabel("t [s]")
+    axes[1].set_ylabel("kinetic energy / mass [J/kg]")
+    axes[1].legend(fontsize=8)
+    axes[1].grid(alpha=0.3)
+    fig.suptitle(f"standing wave, {resolutions[0]}^2, depth {depth} m, amplitude {amplitude} m")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "validation_standing_wave.png"), dpi=120)
+    plt.close(fig)
+    return {
+        "depth": depth,
+        "amplitude": amplitude,
+        "omega_linear": omega_lin,
+        "period": period,
+        "periods": periods,
+        "runs": runs,
+    }
+
+
+def _verdict(ok: bool) -> str:
+    return "**pass**" if ok else "**FAIL**"
+
+
+def markdown(results: dict, args, wall_s: float) -> str:
+    import jax
+
+    lines = [
+        "# Validation",
+        "",
+        f"`python experiments/validate.py {' '.join(sys.argv[1:])}`  ",
+        f"{platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
+        f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
+        f"{'quick' if args.quick else 'full'} run, {wall_s / 60:.1f} min. Defaults unless "
+        "stated: FLIP ratio 0.95, binary free surface, Jacobi PCG (tol 1e-6), adaptive "
+        "substeps (CFL 1), 2^d particles per cell, reflecting walls with damping 0.7.",
+        "",
+        "Thresholds were fixed before looking at the results. Results are reported as they "
+        "came out.",
+        "",
+        "## Summary",
+        "",
+        "| check | measured | threshold | result |",
+        "|---|---|---|---|",
+    ]
+    summary = []
+    details = []
+    if "dam_break" in results:
+        r = results["dam_break"]
+        for run in r["runs"]:
+            summary.append(
+                (
+                    f"dam break front vs Martin & Moyce, a = {run['cells_per_a']} cells",
+                    f"mean {run['mean_abs']:.1%} (max {run['max_abs']:.1%}, front "
+                    f"{'ahead' if run['mean_signed'] > 0 else 'behind'})",
+                    f"mean ≤ {FRONT_MEAN_ERROR:.0%}",
+                    run["pass"],
+                )
+            )
+        details += [
+            "## Dam break: surge front against Martin & Moyce (1952)",
+            "",
+            "![dam break](validation_dam_break.png)",
+            "",
+            f"A 2D column a = {r['a']} m wide and 2a high (n² = 2, the experiment's 2¼ in "
+            "column) in the origin corner of a closed box 6a long and 2.5a high (the front "
+            "stays clear of the far wall: Z < 5 for T < 3.6). Front: "
+            "`jaxflip.analysis.surge_front` — the leading edge of the liquid in the two "
+            "cells above the floor, walking out from the column in dx bins and stopping at "
+            "the first gap of more than one bin, so detached particles do not count. "
+            "Simulated Z(T) is interpolated at the 15 tabulated experimental times "
+            "(T = 0.41 … 3.33).",
+            "",
+            "Experimental data: J. C. Martin and W. J. Moyce (1952), *Part IV. An "
+            "experimental study of the collapse of liquid columns on a rigid horizontal "
+            "plane*, Phil. Trans. R. Soc. Lond. A 244(882), 312–324, "
+            "doi:10.1098/rsta.1952.0006; Table 2 (n² = 2, a = 2¼ in). **The points were "
+            "transcribed**, not read from the paper here: the Table 2 values as reproduced "
+            "in open CFD post-processing scripts, cross-checked against a digitisation of "
+            "the paper's Fig. 3 (PySPH, `examples/db_exp_data.py`); the two agree to ~2 % "
+            "(both are in `experiments/data/martin_moyce_1952.csv` and on the plot).",
+            "",
+            "| a / dx | grid | particles | mean abs. error | max abs. error | mean signed "
+            "| best delay ΔT, error after it | max div·dx / sqrt(g·2a) | run s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for run in r["runs"]:
+            details.append(
+                f"| {run['cells_per_a']} | {run['grid']} | {run['particles']:,} "
+                f"| {run['mean_abs']:.1%} | {run['max_abs']:.1%} | {run['mean_signed']:+.1%} "
+                f"| {run['best_shift_T']:.2f}, {run['shifted_mean_abs']:.1%} "
+                f"| {run['max_divergence'] / math.sqrt(G * 2 * r['a']):.1e} "
+                f"| {run['wall_s']:.0f} |"
+            )
+        details += [
+            "",
+            "| T (experiment) | Z experiment | "
+            + " | ".join(f"Z, a = {run['cells_per_a']} cells" for run in r["runs"])
+            + " |",
+            "|---|---|" + "---|" * len(r["runs"]),
+        ]
+        for i, (t, z) in enumerate(zip(r["T_exp"], r["Z_exp"])):
+            details.append(
+                f"| {t:.2f} | {z:.2f} | "
+                + " | ".join(f"{run['z_at_exp'][i]:.2f}" for run in r["runs"])
+                + " |"
+            )
+        details += [
+            "",
+            f"Threshold: mean absolute relative error ≤ {FRONT_MEAN_ERROR:.0%} over the "
+            "tabulated points, for each resolution. The "
+            "simulated front runs ahead of the experiment; an inviscid, free-slip solver is "
+            "expected to, since the experiment's front is slowed by floor friction and by "
+            "the time the retaining plate took to clear. The best single delay ΔT is "
+            "reported for information only — it is not used for the verdict.",
+            "",
+        ]
+    if "tank" in results:
+        r = results["tank"]
+        for run in r["runs"]:
+            summary.append(
+                (
+                    f"tank at rest, H = 0.5 m + {run['top_cell_fraction']:.1f} dx, "
+                    f"{run['surface']}: spurious speed",
+                    f"RMS {run['rms']:.1e}, max {run['max']:.1e} × sqrt(gH)",
+                    f"RMS ≤ {TANK_RMS:.0e}, max ≤ {TANK_MAX:.0e}",
+                    run["pass"],
+                )
+            )
+        details += [
+            "## Tank at rest",
+            "",
+            "![tank](validation_tank.png)",
+            "",
+            f"`scenes.tank(dim=2, resolution={r['resolution']}, fill_height=H)` in a 1 m box, "
+            f"{r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top row "
+            "of cells at 0.3 and 0.6 of a cell (the jittered 2×2 seeding then leaves some "
+            "or none of the top cells empty), with both free surfaces. Largest RMS and "
+            "largest maximum particle speed over the second half of the run, relative to "
+            "sqrt(g H) ≈ 2.2 m/s.",
+            "",
+            "| H | free surface | particles | RMS speed | max speed | max incl. start-up | run s |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for run in r["runs"]:
+            details.append(
+                f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['surface']} "
+                f"| {run['particles']:,} | {run['rms']:.1e} | {run['max']:.1e} "
+                f"| {run['max_all']:.1e} | {run['wall_s']:.0f} |"
+            )
+        details += [
+            "",
+            f"Threshold: RMS ≤ {TANK_RMS:.0e} and max ≤ {TANK_MAX:.0e} of sqrt(g H) — water "
+            "at rest must look at rest (about 2 mm/s RMS, 2 cm/s for the worst particle at "
+            "this depth).",
+            "",
+        ]
+    if "volume" in results:
+        r = results["volume"]
+        for name, run in r["runs"].items():
+            summary.append(
+                (
+                    f"volume after {r['seconds']:g} s sloshing [{name}]",
+                    f"{run['volume_end']:+.1%} (range {run['volume_min']:+.1%} … "
+                    f"{run['volume_max']:+.1%})",
+                    f"\\|change\\| ≤ {VOLUME_DRIFT:.0%}",
+                    run["volume_pass"],
+                )
+            )
+            if "particles_pass" in run:
+                summary.append(
+                    (
+                        f"particles kept [{name}]",
+                        f"{run['particles_end']:+.2%}",
+                        f"loss ≤ {PARTICLE_LOSS:.1%}",
+                        run["particles_pass"],
+                    )
+                )
+            summary.append(
+                (
+                    f"divergence after projection [{name}]",
+                    f"{run['divergence_rel']:.1e} × sqrt(gH)",
+                    f"≤ {DIVERGENCE:.0e}",
+                    run["divergence_pass"],
+                )
+            )
+        details += [
+            "## Volume and divergence over a long sloshing run",
+            "",
+            "![volume](validation_volume.png)",
+            "",
+            f"`scenes.dam_break(dim=2, resolution={r['resolution']})` (column 0.4 × 0.6 m in a "
+            f"1 m box), {r['seconds']:g} s of sloshing. Volume: cells holding at least one "
+            "particle, relative to t = 0 (`analysis.occupied_cells`). Divergence: the "
+            "solver's own `stats.divergence` (max over fluid cells of |div u − target|·dx "
+            "after the projection), the largest of any step, relative to sqrt(g H) = "
+            f"{math.sqrt(G * r['height']):.2f} m/s (H = column height).",
+            "",
+            "| run | grid | particles | volume at end | volume min / max | particles at end "
+            "| max div·dx / sqrt(gH) | max CG iterations | max CG residual | run s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, run in r["runs"].items():
+            details.append(
+                f"| {name} | {run['grid']} | {run['particles']:,} | {run['volume_end']:+.1%} "
+                f"| {run['volume_min']:+.1%} / {run['volume_max']:+.1%} "
+                f"| {run['particles_end']:+.2%} | {run['divergence_rel']:.1e} "
+                f"| {run['max_cg_iterations']} | {run['max_cg_residual']:.1e} "
+                f"| {run['wall_s']:.0f} |"
+            )
+        details += [
+            "",
+            f"Thresholds: occupied volume within ±{VOLUME_DRIFT:.0%} of the start at the end "
+            "of the run (a liquid must not visibly shrink); without reseeding no more than "
+            f"{PARTICLE_LOSS:.1%} of the particles lost; divergence ≤ {DIVERGENCE:.0e} × "
+            "sqrt(gH), about a hundred times the scale the CG tolerance (1e-6, relative) "
+            "allows in float32. With reseeding the particle count changes by design.",
+            "",
+        ]
+    if "standing_wave" in results:
+        r = results["standing_wave"]
+        for run in r["runs"]:
+            label = f"{run['transfer']}, {run['surface']}, {run['resolution']}²"
+            summary.append(
+                (
+                    f"standing-wave frequency [{label}]",
+                    f"{run['omega_error']:+.1%}",
+                    f"\\|error\\| ≤ {FREQUENCY_ERROR:.0%}",
+                    run["frequency_pass"],
+                )
+            )
+            summary.append(
+                (
+                    f"standing-wave damping ratio [{label}]",
+                    f"{run['damping_ratio']:.4f}",
+                    f"≤ {DAMPING_RATIO}",
+                    run["damping_pass"],
+                )
+            )
+            if run["surface"] == "ghost":
+                summary.append(
+                    (
+                        f"wave energy after 4 periods [{label}]",
+                        f"{run['energy_left_4_periods']:.0%}",
+                        f"≥ {ENERGY_LEFT:.0%}",
+                        run["energy_pass"],
+                    )
+                )
+        details += [
+            "## Standing wave: frequency, damping, FLIP vs PIC energy decay",
+            "",
+            "![standing wave](validation_standing_wave.png)",
+            "",
+            f"`scenes.standing_wave(depth={r['depth']}, amplitude={r['amplitude']}, mode=1)` "
+            f"in a 1 m box: linear theory ω² = g k tanh(k h), k = π/L, gives "
+            f"ω = {r['omega_linear']:.4f} rad/s (period {r['period']:.3f} s; kA = "
+            f"{math.pi * r['amplitude']:.3f}, so nonlinear corrections are ~0.4 %), run for "
+            f"{r['periods']:g} periods. The mode amplitude a(t) = (2h/N) Σ cos(k x_p) "
+            "(`analysis.mode_amplitude`, every particle contributes) is fitted with "
+            "A e^(−γt) cos(ωt + φ) + c (`analysis.fit_damped_cosine`). Damping ratio "
+            "ζ = γ/ω; wave energy left after four periods e^(−2γ·4T) (energy ∝ amplitude²); "
+            "kinetic energy averaged over the last period divided by that over the first "
+            "is shown as a cross-check (it includes FLIP's particle noise, which does not "
+            "decay).",
+            "",
+            "| transfer | free surface | grid | ω error | damping ratio ζ | energy left after "
+            "4 periods | KE last / first period | fit RMS residual / A | run s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for run in r["runs"]:
+            details.append(
+                f"| {run['transfer']} | {run['surface']} | {run['grid']} "
+                f"| {run['omega_error']:+.2%} | {run['damping_ratio']:.4f} "
+                f"| {run['energy_left_4_periods']:.0%} | {run['kinetic_last_over_first']:.2f} "
+                f"| {run['fit_rms'] / r['amplitude']:.3f} | {run['wall_s']:.0f} |"
+            )
+        details += [
+            "",
+            f"Thresholds: frequency within {FREQUENCY_ERROR:.0%} of linear theory; damping "
+            f"ratio ≤ {DAMPING_RATIO} (the physical damping of a water wave this size is "
+            "~1e-5: all of it is numerical); at least "
+            f"{ENERGY_LEFT:.0%} of the wave energy left after four periods. PIC is expected "
+            "to fail the damping and energy checks (that is what FLIP is for); it is held "
+            "to the same thresholds.",
+            "",
+        ]
+    for name, measured, threshold, ok in summary:
+        lines.append(f"| {name} | {measured} | {threshold} | {_verdict(ok)} |")
+    passed = sum(1 for *_, ok in summary if ok)
+    lines += ["", f"{passed} of {len(summary)} checks pass.", ""]
+    return "\n".join(lines + details)
+
+
+def _strip(results: dict) -> dict:
+    """Results without the long per-step series (for the JSON file)."""
+    out = json.loads(json.dumps(results))
+    for run in out.get("dam_break", {}).get("runs", []):
+        run.pop("T", None)
+        run.pop("Z", None)
+    for run in out.get("tank", {}).get("runs", []):
+        run.pop("t", None)
+        run.pop("max_series", None)
+    for run in out.get("volume", {}).get("runs", {}).values():
+        run.pop("series", None)
+    for run in out.get("standing_wave", {}).get("runs", []):
+        for key in ("t", "amplitude", "kinetic"):
+            run.pop(key, None)
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="coarse grids, short runs")
+    parser.add_argument("--only", nargs="+", choices=CHECKS, help="run only these checks")
+    parser.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
+    parser.add_argument("--dam-break-cells", type=int, nargs="+", help="cells per column width a")
+    parser.add_argument("--tank-resolution", type=int)
+    parser.add_argument("--tank-seconds", type=float)
+    parser.add_argument("--volume-resolution", type=int)
+    parser.add_argument("--volume-seconds", type=float)
+    parser.add_argument("--wave-resolutions", type=int, nargs="+")
+    parser.add_argument("--wave-periods", type=float)
+    args = parser.parse_args(argv)
+    quick = args.quick
+    settings = {
+        "dam_break_cells": args.dam_break_cells or ([8, 16] if quick else [16, 32, 64]),
+        "tank_resolution": args.tank_resolution or (24 if quick else 64),
+        "tank_seconds": args.tank_seconds or (1.0 if quick else 4.0),
+        "volume_resolution": args.volume_resolution or (32 if quick else 64),
+        "volume_seconds": args.volume_seconds or (2.0 if quick else 10.0),
+        "wave_resolutions": args.wave_resolutions or ([32] if quick else [64, 128]),
+        "wave_periods": args.wave_periods or (3.0 if quick else 5.0),
+    }
+    checks = args.only or CHECKS
+    os.makedirs(args.out, exist_ok=True)
+    tick = time.perf_counter()
+    results: dict = {"settings": settings}
+    if "dam_break" in checks:
+        results["dam_break"] = check_dam_break(settings["dam_break_cells"], args.out)
+    if "tank" in checks:
+        results["tank"] = check_tank(
+            settings["tank_resolution"], settings["tank_seconds"], args.out
+        )
+    if "volume" in checks:
+        results["volume"] = check_volume(
+            settings["volume_resolution"], settings["volume_seconds"], args.out
+        )
+    if "standing_wave" in checks:
+        fine = {("FLIP", "binary"), ("FLIP", "ghost"), ("APIC", "ghost")}
+        results["standing_wave"] = check_standing_wave(
+            settings["wave_resolutions"], settings["wave_periods"], args.out, fine
+        )
+    wall = time.perf_counter() - tick
+    text = markdown(results, args, wall)
+    with open(os.path.join(args.out, "validation.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(args.out, "validation.json"), "w") as f:
+        json.dump(_strip(results), f, indent=2)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

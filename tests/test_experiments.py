@@ -1,0 +1,55 @@
+"""Pieces of the experiment scripts that carry logic: the validation report's reference data
+and error measures, and the benchmark's byte count (the scripts themselves run for minutes)."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+EXPERIMENTS = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"
+)
+sys.path.insert(0, EXPERIMENTS)
+
+import compare_phiflow  # noqa: E402
+import validate  # noqa: E402
+
+
+def test_martin_moyce_data_is_the_n2_2_table():
+    t, z = validate.load_martin_moyce("table2")
+    assert len(t) == 15 and np.all(np.diff(t) > 0) and np.all(np.diff(z) > 0)
+    assert (t[0], z[0], t[-1], z[-1]) == (0.41, 1.11, 3.33, 4.11)
+    # The digitised figure agrees with the table to a few per cent where they overlap.
+    tf, zf = validate.load_martin_moyce("fig3")
+    assert np.max(np.abs(np.interp(tf, t, z) / zf - 1)) < 0.05
+
+
+def test_front_errors_and_best_time_shift():
+    t_exp, z_exp = validate.load_martin_moyce()
+    t_sim = np.linspace(0, 4, 401)
+    z_exact = np.interp(t_sim, t_exp, z_exp)
+    assert validate.front_errors(t_sim, z_exact, t_exp, z_exp)["mean_abs"] == pytest.approx(
+        0, abs=1e-9
+    )
+    ahead = validate.front_errors(t_sim, 1.1 * z_exact, t_exp, z_exp)
+    assert ahead["mean_abs"] == pytest.approx(0.1) and ahead["mean_signed"] > 0
+    # A simulation that runs 0.2 ahead in time is realigned by a delay of 0.2.
+    z_early = np.interp(t_sim + 0.2, t_exp, z_exp)
+    shift, error = validate.best_time_shift(t_sim, z_early, t_exp[2:-2], z_exp[2:-2])
+    assert shift == pytest.approx(0.2, abs=0.011) and error < 0.01
+
+
+def test_step_bytes_counts_particles_grid_and_cg():
+    small = compare_phiflow.step_bytes(1000, (32, 32), 2, 50)
+    assert small["total"] == pytest.approx(
+        sum(v for k, v in small.items() if k not in ("total", "working_set"))
+    )
+    more_cg = compare_phiflow.step_bytes(1000, (32, 32), 2, 100)
+    # Each CG iteration moves ~13 cell vectors and the face coefficients, 4 bytes each.
+    per_iteration = (more_cg["cg"] - small["cg"]) / 50
+    cells, faces = 32 * 32, 2 * 32 * 33
+    assert per_iteration == pytest.approx((13 * cells + faces) * 4)
+    more_particles = compare_phiflow.step_bytes(2000, (32, 32), 2, 50)
+    assert more_particles["total"] > small["total"] and more_particles["cg"] == small["cg"]
+    assert compare_phiflow.step_bytes(1000, (16, 16, 16), 2, 50)["total"] > 0
