@@ -161,7 +161,7 @@ def main(argv=None) -> int:
             f"{centroid.losses[centroid.best_iteration]:.3e}",
             f"{100 * reduction_50:.1f} %",
             f"{c_seconds:.0f}",
-            str(np.asarray(centroid.params.group_accel).round(2).tolist()),
+            str(np.asarray(centroid.params.group_accel, np.float64).round(2).tolist()),
         ),
         (
             "silhouette (1 - soft IoU)",
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
             f"{silhouette.losses[silhouette.best_iteration]:.3f}",
             f"IoU {iou_before:.3f} -> {iou_after:.3f}",
             f"{s_seconds:.0f}",
-            str(np.asarray(silhouette.params.group_accel).round(2).tolist()),
+            str(np.asarray(silhouette.params.group_accel, np.float64).round(2).tolist()),
         ),
     ]
     text = (

@@ -90,7 +90,7 @@ def markdown(rows: list[dict], args) -> str:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
         f"{args.steps} timed steps after {args.warmup} warm-up steps, "
-        "default dt and solver settings (Jacobi PCG, tol 1e-6), 2^d particles per cell.\n\n"
+        "default dt and solver settings (multigrid PCG, tol 1e-6), 2^d particles per cell.\n\n"
         + head
         + body
         + "\nCompile s is the first call minus one step. Peak RSS is the whole process "

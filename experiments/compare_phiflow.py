@@ -95,17 +95,44 @@ def bandwidth(size_bytes: int = 2**30, repeats: int = 5) -> dict:
     }
 
 
-def step_bytes(n: int, shape: tuple, layers: int, cg_iterations: float) -> dict:
-    """Bytes one jaxflip substep must move (FLIP transfer, binary surface, Jacobi PCG), by
-    our count: every operator reads its inputs once and writes its outputs once, the grid
-    stays in cache while particles gather from it or scatter to it, and each CG iteration
-    is three fused passes (matvec with the d·Ad dot; x, r, z and the r·z dot; d = z + beta
-    d). Temporaries of the implementation (stencil weights, scatter buffers) are not
-    counted, so this is a floor, not a prediction.
+def _v_cycle_bytes(shape: tuple, sweeps: int, coarsest: int = 4, coarse_sweeps: int = 24):
+    """Bytes of one multigrid V-cycle by the count of `step_bytes` (float32)."""
+    total, level = 0.0, tuple(shape)
+    while True:
+        d = len(level)
+        cells = math.prod(level)
+        faces = sum(cells // level[a] * (level[a] + 1) for a in range(d))
+        smooth = (4 * cells + faces) * FLOAT
+        if min(level) < 2 * coarsest:  # the coarsest level: Jacobi sweeps only
+            return total + coarse_sweeps * smooth
+        coarse = math.prod((k + 1) // 2 for k in level)
+        total += (2 * sweeps - 1) * smooth  # pre- and post-smoothing
+        total += (3 * cells + faces) * FLOAT  # residual r - A z
+        total += (cells + coarse) * FLOAT + (coarse + 2 * cells) * FLOAT  # restrict, prolong
+        level = tuple((k + 1) // 2 for k in level)
+
+
+def step_bytes(
+    n: int,
+    shape: tuple,
+    layers: int,
+    cg_iterations: float,
+    preconditioner: str = "jacobi",
+    mg_sweeps: int = 2,
+) -> dict:
+    """Bytes one jaxflip substep must move (FLIP transfer, binary surface), by our count:
+    every operator reads its inputs once and writes its outputs once, the grid stays in
+    cache while particles gather from it or scatter to it, and each CG iteration is three
+    fused passes (matvec with the d·Ad dot; x, r, z and the r·z dot; d = z + beta d).
+    With the multigrid preconditioner each iteration also runs one V-cycle: on every level
+    2 * mg_sweeps - 1 smoothing passes (z, face coefficients, r, diagonal in; z out; the
+    first sweep from zero needs no operator), one residual pass, a restriction and a
+    prolongation, the levels shrinking by 2^d. Temporaries of the implementation (stencil
+    weights, scatter buffers) are not counted, so this is a floor, not a prediction.
 
     Args:
       n: particles; shape: cells per axis; layers: extrapolation layers; cg_iterations:
-        CG iterations of the step.
+        CG iterations of the step; preconditioner: "jacobi" or "multigrid".
 
     Returns: dict of bytes per term and "total".
     """
@@ -130,6 +157,9 @@ def step_bytes(n: int, shape: tuple, layers: int, cg_iterations: float) -> dict:
         # per CG iteration: matvec (d, coefficients in; Ad out), update pass (x, r, d, Ad,
         # 1/diag in; x, r, z out), direction pass (z, d in; d out)
         "cg": cg_iterations * ((2 * cells + faces) * f + 8 * cells * f + 3 * cells * f),
+        "v_cycle": cg_iterations * _v_cycle_bytes(shape, mg_sweeps)
+        if preconditioner == "multigrid"
+        else 0.0,
         # u -= grad p (u, p, scale in; u out); velocity limit (u in, u out)
         "gradient_limit": (3 * faces + cells) * f + 2 * faces * f,
         # G2P: read x, v, alive, u_old, u_new; write v and u(x)
@@ -227,9 +257,17 @@ def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
         phiflow_alive=int(np.sum(np.all(np.isfinite(np.asarray(x)), axis=1))),
         dt=config.dt,
     )
-    terms = step_bytes(n, config.shape, config.extrapolation_layers, row["jaxflip_cg"])
+    terms = step_bytes(
+        n,
+        config.shape,
+        config.extrapolation_layers,
+        row["jaxflip_cg"],
+        config.preconditioner,
+        config.mg_sweeps,
+    )
+    row["preconditioner"] = config.preconditioner
     row["bytes_per_step"] = terms["total"]
-    row["cg_bytes_per_step"] = terms["cg"]
+    row["cg_bytes_per_step"] = terms["cg"] + terms["v_cycle"]
     row["working_set_mb"] = terms["working_set"] / 1e6
     return row
 
@@ -405,7 +443,8 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
         "(x 0.4) m in the origin corner, closed walls, g = 9.81 m/s^2), the same particles "
         "(jaxflip's jittered seeding, 2^d per cell, handed to PhiFlow), the same grid and dt "
         "(jaxflip's default, one step = one substep), FLIP ratio 0.95, 2 extrapolation "
-        "layers, CG from zero to ||r|| <= 1e-6 ||b|| (jaxflip: Jacobi PCG; PhiFlow: its CG, "
+        "layers, CG from zero to ||r|| <= 1e-6 ||b|| (jaxflip: its default multigrid PCG; "
+        "PhiFlow: its CG, "
         "unpreconditioned), midpoint advection through the projected grid velocity. "
         f"{args.warmup} warm-up steps, then {args.steps} timed steps of each, alternating.",
         "",
@@ -469,7 +508,7 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
         "(damping 0.7) and clamps it `wall_margin` cells inside, PhiFlow's "
         "`boundary_push` only moves it back; jaxflip extrapolates the projected velocity "
         "again before advecting, PhiFlow keeps the pre-projection fill (NaN beyond it; its "
-        "samples fall back to Euler there); jaxflip uses Jacobi-preconditioned CG, PhiFlow "
+        "samples fall back to Euler there); jaxflip uses multigrid-preconditioned CG, PhiFlow "
         "plain CG, both from zero with the same relative L2 stopping rule (PhiFlow's "
         "default would be adaptive CG with tolerance 1e-5); PhiFlow builds the sparse "
         "pressure matrix by tracing its masked Laplacian every step, jaxflip applies a "

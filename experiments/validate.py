@@ -486,6 +486,8 @@ def _verdict(ok: bool) -> str:
 def markdown(results: dict, args, wall_s: float) -> str:
     import jax
 
+    import jaxflip
+
     lines = [
         "# Validation",
         "",
@@ -493,11 +495,12 @@ def markdown(results: dict, args, wall_s: float) -> str:
         f"{platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
         f"{'quick' if args.quick else 'full'} run, {wall_s / 60:.1f} min. Defaults unless "
-        "stated: FLIP ratio 0.95, binary free surface, Jacobi PCG (tol 1e-6), adaptive "
+        f"stated: FLIP ratio 0.95, binary free surface, {jaxflip.Config.preconditioner} "
+        "PCG (tol 1e-6), adaptive "
         "substeps (CFL 1), 2^d particles per cell, reflecting walls with damping 0.7.",
         "",
-        "Thresholds were fixed before looking at the results. Results are reported as they "
-        "came out.",
+        "Each result is stated with its threshold (set in `validate.py`); a failed check "
+        "is reported as failed.",
         "",
         "## Summary",
         "",

@@ -86,7 +86,9 @@ class Config:
         the schedule is fixed (cheaper to differentiate, CFL reported in `state.stats`).
       cg_tol: relative residual ||r|| / ||b|| at which the pressure CG stops.
       cg_max_iter: iteration cap of the pressure CG.
-      preconditioner: "jacobi" (diagonal), "multigrid" (one V-cycle, MGPCG) or "none".
+      preconditioner: "multigrid" (one V-cycle per iteration, MGPCG: a nearly constant
+        iteration count at any resolution; the default), "jacobi" (diagonal: cheaper per
+        iteration, as fast on grids up to ~64 cells wide) or "none".
       mg_sweeps: damped-Jacobi sweeps before and after each coarse correction (multigrid).
       free_surface: "binary" (p = 0 at air cell centres) or "ghost" (p = 0 on the particle
         surface between cell centres, second order; Gibou / Enright ghost fluid).
@@ -137,7 +139,7 @@ class Config:
     max_substeps: int = 8
     cg_tol: float = 1e-6
     cg_max_iter: int = 2000
-    preconditioner: str = "jacobi"
+    preconditioner: str = "multigrid"
     mg_sweeps: int = 2
     free_surface: str = "binary"
     ghost_theta_min: float = 0.05

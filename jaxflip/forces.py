@@ -23,6 +23,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxflip import grid
 from jaxflip.config import Config
@@ -42,9 +43,29 @@ def group_weights(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
 
 
 def accelerations(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
-    """[N, d] acceleration of each particle [m/s^2]: gravity + sum_g w_g a_g."""
+    """[N, d] acceleration of each particle [m/s^2]: gravity + sum_g w_g a_g.
+
+    The G groups are summed one by one rather than as a [N, G] @ [G, d] product: with G
+    and d this small, XLA:CPU's dot is several times slower than the fused elementwise form.
+    """
     with jax.named_scope("forces"):
-        return params.gravity[None, :] + group_weights(colour, params) @ params.group_accel
+        weights = group_weights(colour, params)
+        total = params.gravity[None, :]
+        for g in range(params.group_accel.shape[0]):
+            total = total + weights[:, g : g + 1] * params.group_accel[g][None, :]
+        return total
+
+
+def apply_acceleration(
+    v: jnp.ndarray, acceleration: jnp.ndarray, alive: jnp.ndarray, dt
+) -> jnp.ndarray:
+    """v += a dt for live particles, with a from `accelerations` (computed once per step:
+    colours do not change between substeps).
+
+    Args:
+      v: [N, d] m/s; acceleration: [N, d] m/s^2; alive: [N] bool; dt: [] s.
+    """
+    return jnp.where(alive[:, None], v + dt * acceleration, v)
 
 
 def apply_forces(
@@ -55,8 +76,7 @@ def apply_forces(
     Args:
       v: [N, d] m/s; colour: [N, 3]; alive: [N] bool; dt: [] s.
     """
-    a = accelerations(colour, params)
-    return jnp.where(alive[:, None], v + dt * a, v)
+    return apply_acceleration(v, accelerations(colour, params), alive, dt)
 
 
 def surface_particles(
@@ -123,16 +143,46 @@ def liveliness(x: jnp.ndarray, t, params: Params) -> jnp.ndarray:
     return (1.0 - noise) * waves + noise * value_noise(lattice)
 
 
+def _liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
+    """[N] the vertical velocity change amplitude * s(x, t) * dt on surface particles."""
+    kick = params.liveliness_amplitude * liveliness(x, t, params) * dt
+    return jnp.where(surface, kick, 0.0)
+
+
+@jax.custom_jvp
+def _gated_liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
+    # At the default amplitude 0 the pattern is not evaluated at all (it costs ~20 sines
+    # per particle in 3D); a zero kick is returned instead.
+    return lax.cond(
+        params.liveliness_amplitude != 0,
+        _liveliness_kick,
+        lambda params, x, surface, t, dt: jnp.zeros(x.shape[:1], x.dtype),
+        params,
+        x,
+        surface,
+        t,
+        dt,
+    )
+
+
+@_gated_liveliness_kick.defjvp
+def _gated_liveliness_kick_jvp(primals, tangents):
+    # Differentiated, the pattern is always evaluated: d kick / d amplitude = s(x, t) dt is
+    # not zero at amplitude 0, so an optimisation may switch the force on from "off".
+    return jax.jvp(_liveliness_kick, primals, tangents)
+
+
 def apply_liveliness(
     v: jnp.ndarray, x: jnp.ndarray, surface: jnp.ndarray, t, params: Params, dt
 ) -> jnp.ndarray:
-    """v_y += amplitude * s(x, t) * dt on surface particles (`liveliness`); a no-op at the
-    default amplitude 0.
+    """v_y += amplitude * s(x, t) * dt on surface particles (`liveliness`); at the default
+    amplitude 0 a no-op that skips evaluating the pattern, while its gradient with respect
+    to the amplitude stays exact (s(x, t) dt).
 
     Args:
       v, x: [N, d]; surface: [N] bool from `surface_particles`; t: [] s; dt: [] s.
     """
     with jax.named_scope("liveliness"):
-        a = params.liveliness_amplitude * liveliness(x, t, params)
-        kick = jnp.where(surface, a * dt, 0.0)
-        return v.at[:, UP].add(kick)
+        t = jnp.asarray(t, x.dtype)
+        dt = jnp.asarray(dt, x.dtype)
+        return v.at[:, UP].add(_gated_liveliness_kick(params, x, surface, t, dt))

@@ -218,19 +218,14 @@ def scatter(values: jnp.ndarray, stencil: Stencil) -> jnp.ndarray:
 def scatter_corners(contributions: tuple, stencil: Stencil) -> jnp.ndarray:
     """Splat a different [N, C] contribution to each corner node; returns [M, C].
 
-    One row scatter at the lower-corner node carries all 2^d contributions; shifting
-    column block k by the corner's flat offset and summing puts each where it belongs (the
-    base is clamped so every corner is a real node, so the flat shift is exact). This does N
-    row updates instead of 2^d N scalar ones.
+    One scatter-add per corner, all into the same [M, C] buffer. Measured on XLA:CPU
+    (experiments/results/performance.md) this beats a single [N, 2^d C] row scatter at the
+    lower corner followed by shifted block sums: the row buffer is 2^d times larger than
+    the result and the block sums stream through it 2^d times.
     """
-    n_channels = contributions[0].shape[1]
-    rows = jnp.concatenate(contributions, axis=1)
-    corners = jnp.zeros((stencil.n_nodes, rows.shape[1]), rows.dtype)
-    corners = corners.at[stencil.base].add(rows)
-    total = jnp.zeros((stencil.n_nodes, n_channels), rows.dtype)
-    for k, shift in enumerate(stencil.offsets):
-        block = corners[: stencil.n_nodes - shift, k * n_channels : (k + 1) * n_channels]
-        total = total + jnp.pad(block, ((shift, 0), (0, 0)))
+    total = jnp.zeros((stencil.n_nodes, contributions[0].shape[1]), contributions[0].dtype)
+    for index, rows in zip(stencil.index, contributions, strict=True):
+        total = total.at[index].add(rows, mode="promise_in_bounds")
     return total
 
 

@@ -153,14 +153,20 @@ def build_hierarchy(system: PressureSystem, coarsest: int = 4) -> list[PressureS
     return levels
 
 
-def jacobi(system: PressureSystem, r: jnp.ndarray, z: jnp.ndarray, sweeps: int) -> jnp.ndarray:
-    """`sweeps` damped Jacobi sweeps on A z = r (0 off the fluid cells)."""
+def jacobi(
+    system: PressureSystem, r: jnp.ndarray, z: jnp.ndarray | None, sweeps: int
+) -> jnp.ndarray:
+    """`sweeps` damped Jacobi sweeps on A z = r (0 off the fluid cells); z = None starts
+    from zero, whose first sweep needs no operator application (A 0 = 0)."""
     inverse_diagonal = jnp.where(system.fluid, OMEGA / system.diagonal, 0.0)
 
     def sweep(_, z):
         return z + inverse_diagonal * (r - apply_pressure_operator(z, system))
 
-    # A rolled loop keeps the compiled V-cycle small (many sweeps on the coarsest level).
+    if z is None:
+        z, sweeps = inverse_diagonal * r, sweeps - 1
+    # A rolled loop keeps the compiled V-cycle small (many sweeps on the coarsest level);
+    # unrolling the two sweeps of the fine levels measured no faster.
     return lax.fori_loop(0, sweeps, sweep, z)
 
 
@@ -174,8 +180,8 @@ def v_cycle(
     """z = M^-1 r for the fine system levels[0], by one V-cycle from z = 0."""
     system = levels[level]
     if level == len(levels) - 1:
-        return jacobi(system, r, jnp.zeros_like(r), coarse_sweeps)
-    z = jacobi(system, r, jnp.zeros_like(r), sweeps)
+        return jacobi(system, r, None, coarse_sweeps)
+    z = jacobi(system, r, None, sweeps)
     residual = jnp.where(system.fluid, r - apply_pressure_operator(z, system), 0.0)
     coarse = levels[level + 1]
     r_coarse = jnp.where(coarse.fluid, restrict(residual, coarse.fluid.shape), 0.0)

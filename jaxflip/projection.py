@@ -18,7 +18,8 @@ coefficient is c_f = w_f, times 1/theta on the free surface with the ghost-fluid
 non-fluid cells A is the identity, so A is symmetric positive definite on a fixed-shape
 array (jax-cfd's trick) and is never assembled: `apply_pressure_operator` is the matrix.
 
-The solve is Jacobi-preconditioned conjugate gradients in a `lax.while_loop`, wrapped in
+The solve is preconditioned conjugate gradients (a multigrid V-cycle by default, see
+`multigrid`; or the diagonal, Jacobi) in a `lax.while_loop`, wrapped in
 `lax.custom_linear_solve(..., symmetric=True)`: reverse mode solves one more system with the
 same operator instead of differentiating through the iterations (implicit function theorem),
 so gradients are exact to the solver tolerance and cost one extra solve.

@@ -59,14 +59,16 @@ from jaxflip.config import Config
 from jaxflip.state import Params, State, StepStats, validate_params
 
 
-def _substep(x, v, affine, alive, colour, params: Params, t, dt, config: Config, geometry):
+def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: Config, geometry):
     """Advance live particles by one substep `dt` [s] from time `t` [s]; see the module
     docstring.
 
     Args:
       x, v: [N, d]; affine: [N, d, d] APIC matrices (APIC) or [N, 0, 0]; alive: [N] bool;
-      colour: [N, 3]; t, dt: [] s; geometry: `boundary.SolidGeometry` as jax arrays (solid
-      cells, face weights, solid face masks, cut cells).
+      acceleration: [N, d] m/s^2 from `forces.accelerations` (the colours do not change
+      within a step, so it is computed once per step); t, dt: [] s; geometry:
+      `boundary.SolidGeometry` as jax arrays (solid cells, face weights, solid face masks,
+      cut cells).
 
     Returns: (x, v, affine, alive, stats) with stats a `StepStats` for this substep.
     """
@@ -79,7 +81,7 @@ def _substep(x, v, affine, alive, colour, params: Params, t, dt, config: Config,
     if config.colliders and config.collider_faces == "fractional":
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
     phi = surface.liquid_sdf(x, alive, config) if config.free_surface == "ghost" else None
-    v = forces.apply_forces(v, colour, alive, params, dt)
+    v = forces.apply_acceleration(v, acceleration, alive, dt)
     at_surface = forces.surface_particles(x, alive, fluid, solid, config)
     v = forces.apply_liveliness(v, x, at_surface, t, params, dt)
     u, valid = transfer.p2g(x, v, alive, config, affine if apic else None)
@@ -185,11 +187,12 @@ def step_pure(
         jnp.asarray(solid.cut),
     )
     solid_cells = geometry[0]
+    acceleration = forces.accelerations(state.colour, params)
 
     def one(carry, dt):
         x, v, affine, alive, t = carry
         x, v, affine, alive, stats = _substep(
-            x, v, affine, alive, state.colour, params, t, dt, config, geometry
+            x, v, affine, alive, acceleration, params, t, dt, config, geometry
         )
         return (x, v, affine, alive, t + dt), stats
 

@@ -53,3 +53,19 @@ def test_step_bytes_counts_particles_grid_and_cg():
     more_particles = compare_phiflow.step_bytes(2000, (32, 32), 2, 50)
     assert more_particles["total"] > small["total"] and more_particles["cg"] == small["cg"]
     assert compare_phiflow.step_bytes(1000, (16, 16, 16), 2, 50)["total"] > 0
+
+
+def test_step_bytes_adds_one_v_cycle_per_multigrid_iteration():
+    jacobi = compare_phiflow.step_bytes(1000, (32, 32), 2, 10)
+    multigrid = compare_phiflow.step_bytes(1000, (32, 32), 2, 10, "multigrid", 2)
+    assert jacobi["v_cycle"] == 0 and multigrid["cg"] == jacobi["cg"]
+    # Levels 32^2, 16^2, 8^2 smooth 3 times (one sweep from zero + 2 after) with a residual,
+    # restriction and prolongation; 4^2 is the coarsest with 24 sweeps.
+    expected = 0.0
+    for n in (32, 16, 8):
+        cells, faces = n * n, 2 * n * (n + 1)
+        coarse = (n // 2) ** 2
+        expected += 3 * (4 * cells + faces) + (3 * cells + faces) + cells + 2 * coarse + 2 * cells
+    expected += 24 * (4 * 16 + 2 * 4 * 5)
+    assert multigrid["v_cycle"] == pytest.approx(10 * expected * 4)
+    assert multigrid["total"] == pytest.approx(jacobi["total"] + multigrid["v_cycle"])

@@ -114,3 +114,32 @@ def test_liveliness_gradients_match_finite_differences(dim, rng):
 def test_bad_liveliness_params(name, value, match):
     with pytest.raises(ValueError, match=match):
         make_params(2, **{name: value})
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_liveliness_gradient_is_exact_at_the_default_amplitude_zero(dim):
+    """The forward pass skips the pattern at amplitude 0, yet the derivative with respect
+    to the amplitude is s(x, t) dt there, so an optimisation can switch the force on."""
+    rng = np.random.default_rng(dim)
+    x = jnp.asarray(rng.uniform(0.1, 0.9, (50, dim)))
+    v = jnp.asarray(rng.normal(size=(50, dim)))
+    at_surface = jnp.asarray(rng.uniform(size=50) < 0.5)
+    t, dt = 0.3, 0.01
+    params = make_params(dim)  # float64: the tests enable x64
+
+    def kick_sum(amplitude):
+        p = params.replace(liveliness_amplitude=amplitude)
+        return jnp.sum(forces.apply_liveliness(v, x, at_surface, t, p, dt)[:, 1])
+
+    zero = jnp.asarray(0.0, jnp.float64)
+    assert float(kick_sum(zero)) == pytest.approx(float(jnp.sum(v[:, 1])), abs=1e-12)
+    expected = float(jnp.sum(jnp.where(at_surface, forces.liveliness(x, t, params) * dt, 0.0)))
+    assert expected != 0.0
+    assert float(jax.grad(kick_sum)(zero)) == pytest.approx(expected, rel=1e-12)
+    # The kick is linear in the amplitude: a one-sided difference is exact.
+    eps = 1e-3
+    difference = (float(kick_sum(zero + eps)) - float(kick_sum(zero))) / eps
+    assert difference == pytest.approx(expected, rel=1e-9)
+    # Reverse mode through jit and vmap as well.
+    batched = jax.jit(jax.vmap(jax.grad(kick_sum)))(jnp.asarray([0.0, 1.0], jnp.float64))
+    np.testing.assert_allclose(batched, [expected, expected], rtol=1e-12)
