@@ -610,8 +610,11 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
         "Bytes by our count (`compare_phiflow.step_bytes`): each operator of the step reads "
         "its inputs and writes its outputs once (particles: x, v, colour, alive; grid: face "
         "velocities, masks, pressure-system coefficients; per CG iteration three fused "
-        "passes over ~13 cell-sized vectors plus the face coefficients), with jaxflip's "
-        "mean CG iterations of the timed steps. It ignores the implementation's "
+        "passes over ~13 cell-sized vectors plus the face coefficients and, with the "
+        "multigrid preconditioner, one V-cycle: 2 sweeps - 1 smoothing passes, a residual, "
+        "a restriction and a prolongation per level), with jaxflip's "
+        "mean CG iterations of the timed steps; 'of which CG' includes the V-cycles. It "
+        "ignores the implementation's "
         "temporaries and assumes gathers and scatters hit cache, so it is a floor. Working "
         "set: the particle arrays plus ~6 face and ~8 cell arrays; where it fits in cache "
         "the memory floor is not the binding one.",

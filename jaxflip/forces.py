@@ -46,7 +46,8 @@ def accelerations(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
     """[N, d] acceleration of each particle [m/s^2]: gravity + sum_g w_g a_g.
 
     The G groups are summed one by one rather than as a [N, G] @ [G, d] product: with G
-    and d this small, XLA:CPU's dot is several times slower than the fused elementwise form.
+    and d this small the fused elementwise form is faster on XLA:CPU (6.4 vs 9.5 ms for
+    201k particles, experiments/results/performance.md).
     """
     with jax.named_scope("forces"):
         weights = group_weights(colour, params)
@@ -151,8 +152,8 @@ def _liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
 
 @jax.custom_jvp
 def _gated_liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
-    # At the default amplitude 0 the pattern is not evaluated at all (it costs ~20 sines
-    # per particle in 3D); a zero kick is returned instead.
+    # At the default amplitude 0 the pattern is not evaluated at all (ten sines per
+    # particle in 3D: 34 ms at 201k particles); a zero kick is returned instead.
     return lax.cond(
         params.liveliness_amplitude != 0,
         _liveliness_kick,
