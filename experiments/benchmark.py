@@ -73,6 +73,8 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int) -> dict:
 def markdown(rows: list[dict], args) -> str:
     import jax
 
+    import jaxflip
+
     head = (
         "| dim | grid | particles | ms/step (median) | particle-steps/s | compile s "
         "| CG it./projection | substeps | peak RSS MB |\n"
@@ -90,7 +92,8 @@ def markdown(rows: list[dict], args) -> str:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
         f"{args.steps} timed steps after {args.warmup} warm-up steps, "
-        "default dt and solver settings (multigrid PCG, tol 1e-6), 2^d particles per cell.\n\n"
+        f"default dt and solver settings ({jaxflip.Config.preconditioner} PCG, "
+        f"tol {jaxflip.Config.cg_tol:g}), 2^d particles per cell.\n\n"
         + head
         + body
         + "\nCompile s is the first call minus one step. Peak RSS is the whole process "

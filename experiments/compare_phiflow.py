@@ -95,21 +95,24 @@ def bandwidth(size_bytes: int = 2**30, repeats: int = 5) -> dict:
     }
 
 
-def _v_cycle_bytes(shape: tuple, sweeps: int, coarsest: int = 4, coarse_sweeps: int = 24):
-    """Bytes of one multigrid V-cycle by the count of `step_bytes` (float32)."""
-    total, level = 0.0, tuple(shape)
-    while True:
-        d = len(level)
+def _v_cycle_bytes(shape: tuple, sweeps: int) -> float:
+    """Bytes of one multigrid V-cycle by the count of `step_bytes` (float32), over the
+    levels of `jaxflip.multigrid.level_shapes`."""
+    from jaxflip import multigrid
+
+    levels = multigrid.level_shapes(tuple(shape))
+    total = 0.0
+    for level, coarse in zip(levels, levels[1:] + [None]):
         cells = math.prod(level)
-        faces = sum(cells // level[a] * (level[a] + 1) for a in range(d))
+        faces = sum(cells // level[a] * (level[a] + 1) for a in range(len(level)))
         smooth = (4 * cells + faces) * FLOAT
-        if min(level) < 2 * coarsest:  # the coarsest level: Jacobi sweeps only
-            return total + coarse_sweeps * smooth
-        coarse = math.prod((k + 1) // 2 for k in level)
+        if coarse is None:  # the coarsest level: Jacobi sweeps only
+            return total + multigrid.COARSE_SWEEPS * smooth
+        coarse_cells = math.prod(coarse)
         total += (2 * sweeps - 1) * smooth  # pre- and post-smoothing
         total += (3 * cells + faces) * FLOAT  # residual r - A z
-        total += (cells + coarse) * FLOAT + (coarse + 2 * cells) * FLOAT  # restrict, prolong
-        level = tuple((k + 1) // 2 for k in level)
+        total += (cells + coarse_cells) * FLOAT + (coarse_cells + 2 * cells) * FLOAT
+    return total
 
 
 def step_bytes(

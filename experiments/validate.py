@@ -47,6 +47,16 @@ DAMPING_RATIO = 0.01  # fitted zeta = gamma / omega (amplitude loses 6 % per per
 ENERGY_LEFT = 0.5  # wave energy left after four periods, fraction
 
 
+def _pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (imported when a plot is drawn)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def load_martin_moyce(source: str = "table2"):
     """(T, Z) arrays of the transcribed Martin & Moyce (1952) n^2 = 2 data (see the CSV)."""
     import numpy as np
@@ -184,10 +194,7 @@ def check_dam_break(sizes, out_dir) -> dict:
             f"({totals['wall_s']:.0f} s)",
             flush=True,
         )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for run in runs:
@@ -249,10 +256,7 @@ def check_tank(resolution: int, seconds: float, out_dir) -> dict:
                 f"{run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
                 flush=True,
             )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for run in runs:
@@ -326,10 +330,7 @@ def check_volume(resolution: int, seconds: float, out_dir) -> dict:
             f"({totals['wall_s']:.0f} s)",
             flush=True,
         )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for name, run in runs.items():
@@ -428,10 +429,7 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
                     f"left {energy_left:.2f} ({totals['wall_s']:.0f} s)",
                     flush=True,
                 )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     base = [r for r in runs if r["resolution"] == resolutions[0]]
     colour = {"FLIP": "C0", "PIC": "C1", "APIC": "C2"}

@@ -75,10 +75,8 @@ class Stencil(NamedTuple):
     than materialising and gathering the stacked block.
 
     Attributes:
-      base: [N] int32 flat index of the lower corner node (row-major in the lattice).
-      index: 2^d arrays [N] int32, flat index of each corner node.
+      index: 2^d arrays [N] int32, flat index of each corner node (row-major).
       weight: 2^d arrays [N], the corner weights (in [0, 1], summing to one per point).
-      offsets: 2^d Python ints, flat offset of each corner from `base`.
       n_nodes: number of lattice nodes.
       corners: 2^d tuples of d bits, which side of the cell each corner is on per axis.
       frac: d arrays [N], the clamped lattice coordinate minus the lower node, in [0, 1].
@@ -88,10 +86,8 @@ class Stencil(NamedTuple):
         (else it was clamped and the weights do not change with the position there).
     """
 
-    base: jnp.ndarray
     index: tuple
     weight: tuple
-    offsets: tuple
     n_nodes: int
     corners: tuple
     frac: tuple
@@ -122,18 +118,14 @@ def hat_stencil(
         coords.append(coord)
         insides.append((coord > 0.0) & (coord < lattice_shape[k] - 1.0))
     base = sum(bases[k] * stride[k] for k in range(dim))
-    index, weight, offsets = [], [], []
+    index, weight = [], []
     corners = tuple(itertools.product((0, 1), repeat=dim))
     for corner in corners:
-        shift = sum(corner[k] * stride[k] for k in range(dim))
-        offsets.append(shift)
-        index.append(base + shift)
+        index.append(base + sum(corner[k] * stride[k] for k in range(dim)))
         weight.append(math.prod(fracs[k] if corner[k] else 1.0 - fracs[k] for k in range(dim)))
     return Stencil(
-        base,
         tuple(index),
         tuple(weight),
-        tuple(offsets),
         math.prod(lattice_shape),
         corners,
         tuple(fracs),

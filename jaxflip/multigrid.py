@@ -30,6 +30,7 @@ from jax import lax
 from jaxflip.projection import PressureSystem, apply_pressure_operator, make_pressure_system
 
 OMEGA = 2.0 / 3.0  # Jacobi damping: smooths the high frequencies of the 2d+1 point stencil
+COARSE_SWEEPS = 24  # Jacobi sweeps on the coarsest level (at most 7 cells along an axis)
 
 
 def coarse_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -174,7 +175,7 @@ def v_cycle(
     levels: list[PressureSystem],
     r: jnp.ndarray,
     sweeps: int = 2,
-    coarse_sweeps: int = 24,
+    coarse_sweeps: int = COARSE_SWEEPS,
     level: int = 0,
 ) -> jnp.ndarray:
     """z = M^-1 r for the fine system levels[0], by one V-cycle from z = 0."""
