@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxflip import colliders as collider_sdf
+from jaxflip import rows
 from jaxflip.config import Config
 
 PUSH_ITERATIONS = 2
@@ -46,10 +47,10 @@ def collision_response(
       friction: [] in [0, 1], fraction of tangential speed removed ("reflect", "slip").
       mode: "reflect", "thesis" or "slip" (see module docstring).
     """
-    v_normal = jnp.sum(v * normal, axis=1, keepdims=True)
+    v_normal = rows.row_dot(v, normal)[:, None]
     if mode == "thesis":
         reversed_v = -damping * v
-        still_inward = jnp.minimum(jnp.sum(reversed_v * normal, axis=1, keepdims=True), 0.0)
+        still_inward = jnp.minimum(rows.row_dot(reversed_v, normal)[:, None], 0.0)
         v_new = reversed_v - still_inward * normal
     elif mode == "slip":
         tangential = v - v_normal * normal
@@ -79,8 +80,8 @@ def collide_walls(
         below, above = x < low, x > high
         # Outward normal of the walls touched, summed over axes (a corner gets the diagonal).
         normal = below.astype(x.dtype) - above.astype(x.dtype)
-        hit = alive & jnp.any(below | above, axis=1)
-        norm2 = jnp.sum(normal**2, axis=1, keepdims=True)
+        hit = alive & rows.row_any(below | above)
+        norm2 = rows.row_norm2(normal)[:, None]
         safe = jnp.where(norm2 > 0, norm2, 1.0)
         normal = jnp.where(norm2 > 0, normal / jnp.sqrt(safe), 0.0)
         v_new = collision_response(v, normal, hit, damping, friction, config.wall_response)
@@ -110,13 +111,13 @@ def push_out(x: jnp.ndarray, alive: jnp.ndarray, colliders: tuple, margin) -> tu
     def push(x):
         phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
         for _ in range(PUSH_ITERATIONS):
-            grad2 = jnp.sum(grad * grad, axis=1)
+            grad2 = rows.row_norm2(grad)
             move = hit & (phi < margin) & (grad2 > 0)
             safe = jnp.where(move, grad2, 1.0)
             step = jnp.where(move, (margin - phi) / safe, 0.0)
             x = x + step[:, None] * grad
             phi, grad = collider_sdf.sdf_and_gradient(colliders, x)
-        norm2 = jnp.sum(grad * grad, axis=1, keepdims=True)
+        norm2 = rows.row_norm2(grad)[:, None]
         ok = hit[:, None] & (norm2 > 0)
         normal = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)
         return x, normal

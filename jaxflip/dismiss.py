@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxflip import rows
 from jaxflip.config import Config
 
 
@@ -22,8 +23,8 @@ def dismiss(x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config) 
     with jax.named_scope("dismiss"):
         low = jnp.asarray(config.origin, x.dtype)
         high = low + jnp.asarray(config.domain_size, x.dtype)
-        inside = jnp.all((x >= low) & (x <= high), axis=1)
+        inside = rows.row_all((x >= low) & (x <= high))
         # Compare squared speed: no sqrt, so no NaN gradient at v = 0.
-        slow = jnp.sum(v * v, axis=1) < config.kill_speed**2
-        finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1)
+        slow = rows.row_norm2(v) < config.kill_speed**2
+        finite = rows.row_all(jnp.isfinite(x)) & rows.row_all(jnp.isfinite(v))
         return alive & inside & slow & finite

@@ -17,19 +17,26 @@ from jaxflip.transfer import MACVelocity
 
 
 def _neighbour_sum(values: jnp.ndarray, mask: jnp.ndarray):
-    """Sum of masked values and count of masked neighbours over the 2d axis neighbours."""
-    total = jnp.zeros_like(values)
-    count = jnp.zeros(values.shape, jnp.int32)
-    masked = jnp.where(mask, values, 0.0)
+    """Sum of masked values and count of masked neighbours over the 2d axis neighbours.
+
+    Both arrays are zero-padded by one face on every side once, and each neighbour is a
+    slice of the padded array: on XLA:CPU this is 3x faster at 64^3 than padding once per
+    neighbour (experiments/results/performance.md). The count is kept in the value dtype.
+    """
+    weight = mask.astype(values.dtype)
+    padded_values = jnp.pad(values * weight, 1)
+    padded_weight = jnp.pad(weight, 1)
     ndim = values.ndim
+    total = jnp.zeros_like(values)
+    count = jnp.zeros_like(values)
     for axis in range(ndim):
-        for side in (0, 1):  # neighbour below (side 0) or above (side 1) along `axis`
-            pad = [(0, 0)] * ndim
-            pad[axis] = (1, 0) if side == 0 else (0, 1)
-            keep = [slice(None)] * ndim
-            keep[axis] = slice(0, -1) if side == 0 else slice(1, None)
-            total = total + jnp.pad(masked, pad)[tuple(keep)]
-            count = count + jnp.pad(mask, pad)[tuple(keep)].astype(jnp.int32)
+        for start in (0, 2):  # neighbour below (0) or above (2) along `axis`
+            window = tuple(
+                slice(start, start + n) if k == axis else slice(1, 1 + n)
+                for k, n in enumerate(values.shape)
+            )
+            total = total + padded_values[window]
+            count = count + padded_weight[window]
     return total, count
 
 
@@ -49,7 +56,7 @@ def extrapolate_component(
         c, ok = carry
         total, count = _neighbour_sum(c, ok)
         fill = ~ok & fillable & (count > 0)
-        safe_count = jnp.where(count > 0, count, 1).astype(c.dtype)
+        safe_count = jnp.where(fill, count, 1.0)
         return jnp.where(fill, total / safe_count, c), ok | fill
 
     return lax.fori_loop(0, layers, layer, (values, valid))

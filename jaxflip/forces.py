@@ -18,6 +18,7 @@ are `Params` leaves, so they are differentiable too. It is off by default (ampli
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -32,14 +33,37 @@ from jaxflip.state import Params
 UP = 1
 
 
+def _group_weight_columns(colour: jnp.ndarray, params: Params) -> list:
+    """The G columns [N] of `group_weights`, as a softmax written out group by group.
+
+    The [N, G, 3] distance tensor and the reductions over its short axes of the textbook
+    form become YNNPACK calls on XLA:CPU that do not fuse (8 ms of a 125 ms step at 201k
+    particles); per-group columns keep the whole softmax in one elementwise loop. The
+    shift by the largest logit is the usual overflow guard; the result does not depend on
+    it, so it carries no gradient (as in `jax.nn.softmax`).
+    """
+    n_groups, n_channels = params.group_colour.shape
+    logits = [
+        -params.group_sharpness
+        * functools.reduce(
+            jnp.add,
+            [(colour[:, c] - params.group_colour[g, c]) ** 2 for c in range(n_channels)],
+        )
+        for g in range(n_groups)
+    ]
+    largest = lax.stop_gradient(functools.reduce(jnp.maximum, logits))
+    exps = [jnp.exp(logit - largest) for logit in logits]
+    total = functools.reduce(jnp.add, exps)
+    return [e / total for e in exps]
+
+
 def group_weights(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
     """[N, G] soft membership of each particle in each colour group (rows sum to one).
 
     Args:
       colour: [N, 3] RGB in [0, 1].
     """
-    distance2 = jnp.sum((colour[:, None, :] - params.group_colour[None, :, :]) ** 2, axis=-1)
-    return jax.nn.softmax(-params.group_sharpness * distance2, axis=-1)
+    return jnp.stack(_group_weight_columns(colour, params), axis=1)
 
 
 def accelerations(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
@@ -50,10 +74,9 @@ def accelerations(colour: jnp.ndarray, params: Params) -> jnp.ndarray:
     201k particles, experiments/results/performance.md).
     """
     with jax.named_scope("forces"):
-        weights = group_weights(colour, params)
         total = params.gravity[None, :]
-        for g in range(params.group_accel.shape[0]):
-            total = total + weights[:, g : g + 1] * params.group_accel[g][None, :]
+        for g, weight in enumerate(_group_weight_columns(colour, params)):
+            total = total + weight[:, None] * params.group_accel[g][None, :]
         return total
 
 

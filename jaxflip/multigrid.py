@@ -15,7 +15,13 @@ The hierarchy is rebuilt inside the step from the fine pressure system (cheap re
   at the domain walls) and restriction R = 2^(2-d) P^T, which is the averaging restriction
   rescaled to the coarse grid's dx^2-scaled equation;
 - smoothing: damped Jacobi (omega = 2/3), `sweeps` before and after the coarse correction,
-  `coarse_sweeps` Jacobi sweeps on the coarsest level.
+  `coarse_sweeps` Jacobi sweeps on the coarsest level;
+- the bottom of the cycle: from the first level with at most `DENSE_CELLS` cells down, the
+  cycle is a fixed linear map of that level's residual, so it is tabulated once per solve
+  as a dense matrix (the cycle applied to each unit vector) and applied as one product.
+  The result is the same operator; only the many tiny kernels and loop iterations of the
+  coarse levels are gone (the 24 sweeps on the 4 x 4 level of a 128 x 128 grid took as
+  long as the fine level's smoothing).
 
 Every piece is linear and R is proportional to P^T, with the same smoother before and
 after, so the V-cycle is a fixed symmetric positive definite operator: a valid CG
@@ -24,6 +30,9 @@ preconditioner, and the adjoint solve of `lax.custom_linear_solve` uses it uncha
 
 from __future__ import annotations
 
+import math
+
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -31,6 +40,10 @@ from jaxflip.projection import PressureSystem, apply_pressure_operator, make_pre
 
 OMEGA = 2.0 / 3.0  # Jacobi damping: smooths the high frequencies of the 2d+1 point stencil
 COARSE_SWEEPS = 24  # Jacobi sweeps on the coarsest level (at most 7 cells along an axis)
+# Levels this small (and all below them) are applied as one tabulated matrix. Building the
+# table costs a batched cycle per unit vector, every solve: at 256 cells (16 x 16) that cost
+# more than it saved at 2D 128^2 (6.9 vs 5.4 ms per step); 64 gains at every size measured.
+DENSE_CELLS = 64
 
 
 def coarse_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -177,25 +190,58 @@ def v_cycle(
     sweeps: int = 2,
     coarse_sweeps: int = COARSE_SWEEPS,
     level: int = 0,
+    bottom: tuple[int, jnp.ndarray] | None = None,
 ) -> jnp.ndarray:
-    """z = M^-1 r for the fine system levels[0], by one V-cycle from z = 0."""
+    """z = M^-1 r for the system levels[level], by one V-cycle from z = 0.
+
+    Args:
+      bottom: optional (level, matrix) from `dense_bottom`: at that level the rest of the
+        cycle is the tabulated matrix.
+    """
     system = levels[level]
+    if bottom is not None and level == bottom[0]:
+        return (r.reshape(-1) @ bottom[1]).reshape(r.shape)
     if level == len(levels) - 1:
         return jacobi(system, r, None, coarse_sweeps)
     z = jacobi(system, r, None, sweeps)
     residual = jnp.where(system.fluid, r - apply_pressure_operator(z, system), 0.0)
     coarse = levels[level + 1]
     r_coarse = jnp.where(coarse.fluid, restrict(residual, coarse.fluid.shape), 0.0)
-    e_coarse = v_cycle(levels, r_coarse, sweeps, coarse_sweeps, level + 1)
+    e_coarse = v_cycle(levels, r_coarse, sweeps, coarse_sweeps, level + 1, bottom)
     z = z + jnp.where(system.fluid, prolong(e_coarse, r.shape), 0.0)
     return jacobi(system, r, z, sweeps)
+
+
+def dense_bottom(
+    levels: list[PressureSystem],
+    sweeps: int = 2,
+    coarse_sweeps: int = COARSE_SWEEPS,
+    max_cells: int = DENSE_CELLS,
+) -> tuple[int, jnp.ndarray] | None:
+    """(level, T) with T [n, n] the V-cycle from `level` down as a matrix, z = r @ T, for the
+    first level of at most `max_cells` cells; None when that is the finest level (there is
+    nothing to save) or no level is that small.
+
+    Row i of T is the cycle applied to the i-th unit vector, so r @ T = sum_i r_i M^-1 e_i
+    is exactly the cycle of r (up to rounding), symmetric or not.
+    """
+    small = [k for k, system in enumerate(levels) if system.fluid.size <= max_cells]
+    if not small or small[0] == 0:
+        return None
+    start = small[0]
+    shape = levels[start].fluid.shape
+    n = math.prod(shape)
+    basis = jnp.eye(n, dtype=levels[start].diagonal.dtype).reshape((n, *shape))
+    rows = jax.vmap(lambda e: v_cycle(levels, e, sweeps, coarse_sweeps, start).reshape(-1))(basis)
+    return start, rows
 
 
 def make_preconditioner(system: PressureSystem, sweeps: int = 2, coarsest: int = 4):
     """The V-cycle preconditioner r -> M^-1 r of `system`."""
     levels = build_hierarchy(system, coarsest)
+    bottom = dense_bottom(levels, sweeps)
 
     def precondition(r):
-        return v_cycle(levels, r, sweeps)
+        return v_cycle(levels, r, sweeps, bottom=bottom)
 
     return precondition

@@ -208,13 +208,22 @@ def ghost_fluid_scale(
 def apply_pressure_operator(p: jnp.ndarray, system: PressureSystem) -> jnp.ndarray:
     """A p: the dx^2-scaled negative Laplacian on fluid cells, identity elsewhere.
 
-    Air neighbours enter with p = 0 (Dirichlet), solid faces carry no flux (Neumann).
+    (A p)_c = sum over the 2d faces f of c of c_f (p_c - p_nb(f)). Air neighbours enter with
+    p = 0 (Dirichlet), solid faces carry no flux (c_f = 0, Neumann). Written as one zero
+    pad of p and 2d slices of it: on XLA:CPU that is 1.4x faster at 64^3 than a pad and a
+    difference per axis, and the V-cycle, made of these, 1.7x (performance.md).
     """
     q = jnp.where(system.fluid, p, 0.0)
+    padded = jnp.pad(q, 1)
     out = jnp.zeros_like(p)
     for axis, w in enumerate(system.coefficient):
-        flux = w * cell_gradient(q, axis)
-        out = out - jnp.diff(flux, axis=axis)
+        for start, faces in ((0, slice(0, -1)), (2, slice(1, None))):  # lower, upper face
+            neighbour = tuple(
+                slice(start, start + n) if k == axis else slice(1, 1 + n)
+                for k, n in enumerate(p.shape)
+            )
+            face = tuple(faces if k == axis else slice(None) for k in range(p.ndim))
+            out = out + w[face] * (q - padded[neighbour])
     return jnp.where(system.fluid, out, p)
 
 

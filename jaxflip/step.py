@@ -52,6 +52,7 @@ from jaxflip import (
     forces,
     projection,
     reseed,
+    rows,
     surface,
     transfer,
 )
@@ -123,7 +124,7 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
         x_new = collide.clamp_to_domain(x_new, alive, config)
     alive_new = dismiss.dismiss(x_new, v_new, alive, config)
 
-    displacement2 = jnp.where(alive, jnp.sum((x_new - x) ** 2, axis=1), 0.0)
+    displacement2 = jnp.where(alive, rows.row_norm2(x_new - x), 0.0)
     max_cfl = jnp.sqrt(jnp.max(lax.stop_gradient(displacement2))) / config.dx
     stats = dataclasses.replace(
         StepStats.zeros(x.dtype),
@@ -156,7 +157,7 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     within dt; clamped to [substeps, max_substeps]. Carries no gradient.
     """
     v = lax.stop_gradient(state.v)
-    speed2 = jnp.max(jnp.where(state.alive, jnp.sum(v * v, axis=1), 0.0))
+    speed2 = jnp.max(jnp.where(state.alive, rows.row_norm2(v), 0.0))
     gravity = lax.stop_gradient(params.gravity)
     group_accel = lax.stop_gradient(params.group_accel)
     accel = jnp.linalg.norm(gravity) + jnp.max(jnp.linalg.norm(group_accel, axis=1))
@@ -209,23 +210,33 @@ def step_pure(
         # Adaptive: n substeps of dt / n, n chosen from the current speed. The loop has the
         # fixed length max_substeps with the unused iterations skipped by lax.cond; each
         # substep is a checkpoint unit so that reverse mode only keeps its inputs, and a
-        # skipped iteration costs next to nothing going backward.
+        # skipped iteration costs next to nothing going backward. The first `substeps`
+        # always run, and the optional rest sits behind one more cond: a skipped iteration
+        # still copies the particle arrays through its cond, and a calm step (n at its
+        # minimum) then pays one such copy instead of max_substeps - substeps of them.
         n = substep_count(state, params, config)
         dt = jnp.asarray(config.dt, dtype) / n.astype(dtype)
         checkpointed = jax.checkpoint(one)
 
-        def maybe(carry_and_stats, k):
+        def run(carry_and_stats):
             carry, worst = carry_and_stats
+            carry, s = checkpointed(carry, dt)
+            return carry, _worst(worst, s)
 
-            def run(c):
-                c, s = checkpointed(c, dt)
-                return c, _worst(worst, s)
+        def maybe(carry_and_stats, k):
+            return lax.cond(k < n, run, lambda c: c, carry_and_stats), None
 
-            return lax.cond(k < n, run, lambda c: (c, worst), carry), None
+        def optional(carry_and_stats):
+            ks = jnp.arange(config.substeps, config.max_substeps)
+            return lax.scan(maybe, carry_and_stats, ks)[0]
 
-        (carry, stats), _ = lax.scan(
-            maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
+        carry_and_stats, _ = lax.scan(
+            lambda c, _: (run(c), None),
+            (carry, StepStats.zeros(dtype)),
+            None,
+            length=config.substeps,
         )
+        carry, stats = lax.cond(n > config.substeps, optional, lambda c: c, carry_and_stats)
     x, v, affine, alive, _ = carry
     colour = state.colour
     if config.reseed_every:
@@ -320,6 +331,7 @@ class StepFn:
         self.geometry = geometry
         self.trace_count = 0
         self._jitted = jax.jit(self._traced_step)
+        self._validated = None  # the last params object that passed `validate_params`
 
     @property
     def solid(self) -> np.ndarray:
@@ -330,8 +342,17 @@ class StepFn:
         return step_pure(state, params, self.config, self.geometry)
 
     def __call__(self, state: State, params: Params) -> State:
-        """Advance `state` by `config.dt`; params are validated first when concrete."""
-        validate_params(params, self.config.dim)
+        """Advance `state` by `config.dt`; params are validated first when concrete.
+
+        The check reads every leaf back to the host (~0.3 ms); a rollout passes the same
+        `Params` object every step, and jax arrays are immutable, so it is checked once.
+        """
+        if params is not self._validated:
+            validate_params(params, self.config.dim)
+            leaves = jax.tree_util.tree_leaves(params)
+            # Only immutable, concrete leaves can be trusted unchanged next call.
+            if all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
+                self._validated = params
         return self._jitted(state, params)
 
     def __repr__(self) -> str:

@@ -89,3 +89,19 @@ def test_gradient_through_mgpcg_matches_finite_differences(rng):
     eps = 1e-5
     fd = (loss(eps) - loss(-eps)) / (2 * eps)
     np.testing.assert_allclose(jax.grad(loss)(0.0), fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dim, resolution, level", [(2, 64, 3), (3, 16, 2)])
+def test_the_tabulated_bottom_of_the_cycle_is_the_cycle(dim, resolution, level, rng):
+    config, u, fluid, faces = _dam_break_system(dim, resolution, "multigrid")
+    system = projection.make_pressure_system(fluid, faces)
+    levels = multigrid.build_hierarchy(system)
+    bottom = multigrid.dense_bottom(levels)
+    assert bottom is not None and bottom[0] == level
+    assert levels[level].fluid.size <= multigrid.DENSE_CELLS < levels[level - 1].fluid.size
+    r = jnp.asarray(np.where(np.asarray(system.fluid), rng.normal(size=config.shape), 0.0))
+    looped = multigrid.v_cycle(levels, r)
+    tabulated = multigrid.v_cycle(levels, r, bottom=bottom)
+    np.testing.assert_allclose(tabulated, looped, rtol=1e-10, atol=1e-12 * float(jnp.max(looped)))
+    # A grid already that small has nothing below it to tabulate.
+    assert multigrid.dense_bottom(levels[level:]) is None
