@@ -210,33 +210,23 @@ def step_pure(
         # Adaptive: n substeps of dt / n, n chosen from the current speed. The loop has the
         # fixed length max_substeps with the unused iterations skipped by lax.cond; each
         # substep is a checkpoint unit so that reverse mode only keeps its inputs, and a
-        # skipped iteration costs next to nothing going backward. The first `substeps`
-        # always run, and the optional rest sits behind one more cond: a skipped iteration
-        # still copies the particle arrays through its cond, and a calm step (n at its
-        # minimum) then pays one such copy instead of max_substeps - substeps of them.
+        # skipped iteration costs next to nothing going backward.
         n = substep_count(state, params, config)
         dt = jnp.asarray(config.dt, dtype) / n.astype(dtype)
         checkpointed = jax.checkpoint(one)
 
-        def run(carry_and_stats):
-            carry, worst = carry_and_stats
-            carry, s = checkpointed(carry, dt)
-            return carry, _worst(worst, s)
-
         def maybe(carry_and_stats, k):
-            return lax.cond(k < n, run, lambda c: c, carry_and_stats), None
+            carry, worst = carry_and_stats
 
-        def optional(carry_and_stats):
-            ks = jnp.arange(config.substeps, config.max_substeps)
-            return lax.scan(maybe, carry_and_stats, ks)[0]
+            def run(c):
+                c, s = checkpointed(c, dt)
+                return c, _worst(worst, s)
 
-        carry_and_stats, _ = lax.scan(
-            lambda c, _: (run(c), None),
-            (carry, StepStats.zeros(dtype)),
-            None,
-            length=config.substeps,
+            return lax.cond(k < n, run, lambda c: (c, worst), carry), None
+
+        (carry, stats), _ = lax.scan(
+            maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
         )
-        carry, stats = lax.cond(n > config.substeps, optional, lambda c: c, carry_and_stats)
     x, v, affine, alive, _ = carry
     colour = state.colour
     if config.reseed_every:
