@@ -232,8 +232,8 @@ def dense_bottom(
     shape = levels[start].fluid.shape
     n = math.prod(shape)
     basis = jnp.eye(n, dtype=levels[start].diagonal.dtype).reshape((n, *shape))
-    rows = jax.vmap(lambda e: v_cycle(levels, e, sweeps, coarse_sweeps, start).reshape(-1))(basis)
-    return start, rows
+    table = jax.vmap(lambda e: v_cycle(levels, e, sweeps, coarse_sweeps, start).reshape(-1))(basis)
+    return start, table
 
 
 def make_preconditioner(system: PressureSystem, sweeps: int = 2, coarsest: int = 4):

@@ -1,11 +1,11 @@
 """Reductions over the short last axis of per-particle arrays: [N, k] -> [N].
 
-Written as explicit sums (and maxima, ands, ors) of the k columns instead of `jnp.sum(a,
-axis=1)`: XLA:CPU (jax 0.10) hands a reduction over a minor axis of length 2-3 to a
-YNNPACK library call that cannot fuse with the elementwise work around it. Measured in the
-dam-break step at 3D 64^3 (experiments/results/performance.md), those calls took ~19 ms of
-a ~125 ms step; the column form stays inside the surrounding loop fusion. The results are
-the same sums, so values and gradients are unchanged.
+Written as explicit sums (and ands, ors) of the k columns instead of `jnp.sum(a, axis=1)`:
+XLA:CPU (jax 0.10) hands a reduction over a minor axis of length 2-3 to a YNNPACK library
+call that cannot fuse with the elementwise work around it. Measured in the dam-break step
+at 3D 64^3 (experiments/results/performance.md), those calls took ~19 ms of a ~120 ms
+step; the column form stays inside the surrounding loop fusion. The results are the same
+sums, so values and gradients are unchanged.
 """
 
 from __future__ import annotations
@@ -13,11 +13,6 @@ from __future__ import annotations
 import functools
 
 import jax.numpy as jnp
-
-
-def row_sum(a: jnp.ndarray) -> jnp.ndarray:
-    """[N, k] -> [N], sum over the last axis."""
-    return functools.reduce(jnp.add, [a[:, k] for k in range(a.shape[1])])
 
 
 def row_dot(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:

@@ -84,6 +84,21 @@ def test_nan_in_params_is_caught_before_tracing():
     assert step.trace_count == 0
 
 
+def test_params_are_checked_again_whenever_they_may_have_changed():
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16)
+    step = jaxflip.make_step(scene.config)
+    state = step(scene.state, scene.params)  # checked, then trusted while it is the same object
+    step(state, scene.params)
+    with pytest.raises(ValueError, match=r"flip_ratio must be <= 1.0, got"):
+        step(state, scene.params.replace(flip_ratio=jnp.asarray(1.5)))
+    # A numpy leaf can change in place, so a Params holding one is checked on every call.
+    mutable = scene.params.replace(gravity=np.array([0.0, -9.81]))
+    step(state, mutable)
+    mutable.gravity[1] = np.nan
+    with pytest.raises(ValueError, match=r"gravity must be finite"):
+        step(state, mutable)
+
+
 @pytest.mark.parametrize(
     "name, value, match",
     [
