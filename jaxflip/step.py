@@ -334,8 +334,9 @@ class StepFn:
     def __call__(self, state: State, params: Params) -> State:
         """Advance `state` by `config.dt`; params are validated first when concrete.
 
-        The check reads every leaf back to the host (~0.3 ms); a rollout passes the same
-        `Params` object every step, and jax arrays are immutable, so it is checked once.
+        The check reads every leaf back to the host (~0.3 ms per call); a Python loop of
+        steps passes the same `Params` object every time, and jax arrays are immutable, so
+        such an object is checked once.
         """
         if params is not self._validated:
             validate_params(params, self.config.dim)

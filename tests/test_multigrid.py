@@ -51,7 +51,7 @@ def _dam_break_system(dim, resolution, preconditioner):
 def test_the_v_cycle_is_symmetric_positive_definite(rng):
     config, u, fluid, faces = _dam_break_system(2, 32, "multigrid")
     system = projection.make_pressure_system(fluid, faces)
-    precondition = multigrid.make_preconditioner(system)
+    precondition = jax.jit(lambda r: multigrid.make_preconditioner(system)(r))
     mask = np.asarray(system.fluid)
     a, b = (jnp.asarray(np.where(mask, rng.normal(size=config.shape), 0.0)) for _ in range(2))
     np.testing.assert_allclose(
@@ -87,8 +87,9 @@ def test_gradient_through_mgpcg_matches_finite_differences(rng):
         return sum(jnp.sum(jnp.sin(c) * w) for c, w in zip(u_new, weights))
 
     eps = 1e-5
-    fd = (loss(eps) - loss(-eps)) / (2 * eps)
-    np.testing.assert_allclose(jax.grad(loss)(0.0), fd, rtol=1e-6)
+    value = jax.jit(loss)
+    fd = (value(eps) - value(-eps)) / (2 * eps)
+    np.testing.assert_allclose(jax.jit(jax.grad(loss))(0.0), fd, rtol=1e-6)
 
 
 @pytest.mark.parametrize("dim, resolution, level", [(2, 64, 3), (3, 16, 2)])
@@ -96,12 +97,14 @@ def test_the_tabulated_bottom_of_the_cycle_is_the_cycle(dim, resolution, level, 
     config, u, fluid, faces = _dam_break_system(dim, resolution, "multigrid")
     system = projection.make_pressure_system(fluid, faces)
     levels = multigrid.build_hierarchy(system)
-    bottom = multigrid.dense_bottom(levels)
-    assert bottom is not None and bottom[0] == level
+    start, table = jax.jit(multigrid.dense_bottom)(levels)
+    assert int(start) == level
     assert levels[level].fluid.size <= multigrid.DENSE_CELLS < levels[level - 1].fluid.size
     r = jnp.asarray(np.where(np.asarray(system.fluid), rng.normal(size=config.shape), 0.0))
-    looped = multigrid.v_cycle(levels, r)
-    tabulated = multigrid.v_cycle(levels, r, bottom=bottom)
+    looped = jax.jit(multigrid.v_cycle)(levels, r)
+    tabulated = jax.jit(
+        lambda levels, r, table: multigrid.v_cycle(levels, r, bottom=(level, table))
+    )(levels, r, table)
     np.testing.assert_allclose(tabulated, looped, rtol=1e-10, atol=1e-12 * float(jnp.max(looped)))
     # A grid already that small has nothing below it to tabulate.
     assert multigrid.dense_bottom(levels[level:]) is None
