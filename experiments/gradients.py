@@ -26,6 +26,8 @@ import subprocess
 import sys
 import time
 
+from report import write_report
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -139,10 +141,7 @@ def main(argv=None) -> int:
         'backward recomputation skips the forward CG solve; "sqrt" nests segments of '
         "~sqrt(n) steps.\n"
     )
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(text, args.out)
     return 0
 
 

@@ -20,6 +20,8 @@ import statistics
 import sys
 import time
 
+from report import write_report
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -220,10 +222,7 @@ def main(argv=None) -> int:
                 flush=True,
             )
     text = markdown(results, argv)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(text, args.out)
     return 0
 
 

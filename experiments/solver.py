@@ -29,6 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import write_report
 
 import jaxflip
 from jaxflip import analysis, boundary, extrapolate, projection, surface, transfer
@@ -297,10 +298,7 @@ def main(argv=None) -> int:
     if "volume" in args.sections:
         parts.append(volume_section(volume_resolution, volume_seconds))
     text = "\n".join(parts)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(text, args.out)
     return 0
 
 

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxflip import rows
 from jaxflip.config import check_finite_number
 
 UP = 1  # the vertical axis
@@ -44,8 +45,8 @@ def _safe_sqrt(q):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, q, 1.0)), 0.0)
 
 
-def _safe_norm(v, axis=-1):
-    return _safe_sqrt(jnp.sum(v * v, axis=axis))
+def _safe_norm(v):
+    return _safe_sqrt(rows.row_norm2(v))
 
 
 def _combine(a, b):
@@ -182,7 +183,7 @@ class HalfSpace(Collider):
 
     def sdf(self, x):
         n = jnp.asarray(self.normal, x.dtype)
-        return jnp.sum(x * n, axis=-1) - self.offset
+        return rows.row_dot(x, n) - self.offset
 
 
 def ground(height: float, dim: int) -> HalfSpace:
@@ -293,7 +294,7 @@ class Capsule(Collider):
         e = jnp.asarray(self.b, x.dtype) - a
         w = x - a
         e2 = float(sum((q - p) ** 2 for p, q in zip(self.a, self.b)))
-        t = jnp.clip(jnp.sum(w * e, axis=-1) / e2, 0.0, 1.0) if e2 > 0 else 0.0
+        t = jnp.clip(rows.row_dot(w, e) / e2, 0.0, 1.0) if e2 > 0 else 0.0
         return _safe_norm(w - e * jnp.asarray(t)[..., None]) - self.radius
 
 
@@ -366,7 +367,7 @@ class HeightField(Collider):
     def sdf(self, x):
         h = jnp.stack([x[..., k] for k in _horizontal(self.dim)], axis=-1)
         g, grad = self.surface(h)
-        return (x[..., UP] - g) / jnp.sqrt(1.0 + jnp.sum(grad * grad, axis=-1))
+        return (x[..., UP] - g) / jnp.sqrt(1.0 + rows.row_norm2(grad))
 
 
 @dataclass(frozen=True)
@@ -671,7 +672,7 @@ def sdf_and_normal(colliders: tuple, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.n
     """Signed distance [N] and unit outward normal [N, d] (the normalised SDF gradient) at
     points `x` [N, d]. Where the gradient vanishes the normal is 0 (double-`where`)."""
     phi, grad = sdf_and_gradient(colliders, x)
-    norm2 = jnp.sum(grad * grad, axis=-1, keepdims=True)
+    norm2 = rows.row_norm2(grad)[..., None]
     ok = norm2 > 0
     normal = jnp.where(ok, grad / jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)
     return phi, normal

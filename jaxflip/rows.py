@@ -1,4 +1,4 @@
-"""Reductions over the short last axis of per-particle arrays: [N, k] -> [N].
+"""Reductions over the short last axis of per-particle arrays: [..., k] -> [...].
 
 Written as explicit sums (and ands, ors) of the k columns instead of `jnp.sum(a, axis=1)`:
 XLA:CPU (jax 0.10) hands a reduction over a minor axis of length 2-3 to a YNNPACK library
@@ -16,20 +16,20 @@ import jax.numpy as jnp
 
 
 def row_dot(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    """[N, k], [N, k] -> [N], the row-wise dot product."""
-    return functools.reduce(jnp.add, [a[:, k] * b[:, k] for k in range(a.shape[1])])
+    """[..., k], [..., k] -> [...], the row-wise dot product."""
+    return functools.reduce(jnp.add, [a[..., k] * b[..., k] for k in range(a.shape[-1])])
 
 
 def row_norm2(a: jnp.ndarray) -> jnp.ndarray:
-    """[N, k] -> [N], the squared Euclidean norm of each row."""
+    """[..., k] -> [...], the squared Euclidean norm of each row."""
     return row_dot(a, a)
 
 
 def row_all(a: jnp.ndarray) -> jnp.ndarray:
-    """[N, k] bool -> [N] bool, True where every entry of the row is."""
-    return functools.reduce(jnp.logical_and, [a[:, k] for k in range(a.shape[1])])
+    """[..., k] bool -> [...] bool, True where every entry of the row is."""
+    return functools.reduce(jnp.logical_and, [a[..., k] for k in range(a.shape[-1])])
 
 
 def row_any(a: jnp.ndarray) -> jnp.ndarray:
-    """[N, k] bool -> [N] bool, True where some entry of the row is."""
-    return functools.reduce(jnp.logical_or, [a[:, k] for k in range(a.shape[1])])
+    """[..., k] bool -> [...] bool, True where some entry of the row is."""
+    return functools.reduce(jnp.logical_or, [a[..., k] for k in range(a.shape[-1])])

@@ -19,7 +19,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxflip import grid
+from jaxflip import grid, rows
 from jaxflip.config import Config
 
 MACVelocity = tuple[jnp.ndarray, ...]
@@ -57,7 +57,7 @@ def p2g(
                     (w * mass)[:, None]
                     * jnp.stack(
                         [
-                            v[:, axis] + jnp.sum(affine[:, axis, :] * offset, axis=1),
+                            v[:, axis] + rows.row_dot(affine[:, axis, :], offset),
                             jnp.ones_like(mass),
                         ],
                         axis=1,
