@@ -2,12 +2,15 @@
 
     python experiments/benchmark.py                 # 2D 64^2, 128^2, 256^2 and 3D 32^3, 64^3
     python experiments/benchmark.py --sizes 2:64 3:32 --steps 30 --json
+    python experiments/benchmark.py --transfer-kernels xla native   # A/B, alternating
     python experiments/benchmark.py --compare phiflow   # side by side with PhiFlow's FLIP
 
 Each case runs in its own subprocess so its peak memory (max resident set size) is its own.
 Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
 and `--warmup` steps, particle-steps per second, compile seconds (first call), mean CG
 iterations per projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
+With several `--transfer-kernels` (`Config.transfer_kernels`) each size runs once per
+kernel, one after the other, so the rows of one size compare like with like.
 
 `--compare phiflow` runs jaxflip and PhiFlow's FLIP on the same dam break instead, in one
 process (see `compare_phiflow.py`, which takes its own options: `--compare phiflow --help`)
@@ -30,7 +33,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
 
 
-def run_case(dim: int, resolution: int, steps: int, warmup: int) -> dict:
+def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -> dict:
     """Benchmark one dam break in this process; returns a row of the table."""
     import jax
     import numpy as np
@@ -38,7 +41,7 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int) -> dict:
     import jaxflip
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution)
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, transfer_kernels=kernels)
     step = jaxflip.make_step(scene.config)
     tick = time.perf_counter()
     state = jax.block_until_ready(step(scene.state, scene.params))
@@ -58,6 +61,7 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int) -> dict:
     return {
         "dim": dim,
         "grid": "x".join(map(str, scene.config.shape)),
+        "transfer_kernels": kernels,
         "particles": n,
         "ms_per_step": ms,
         "particle_steps_per_s": n / (ms * 1e-3),
@@ -76,12 +80,13 @@ def markdown(rows: list[dict], args) -> str:
     import jaxflip
 
     head = (
-        "| dim | grid | particles | ms/step (median) | particle-steps/s | compile s "
-        "| CG it./projection | substeps | peak RSS MB |\n"
-        "|---|---|---|---|---|---|---|---|---|\n"
+        "| dim | grid | transfer kernels | particles | ms/step (median) | particle-steps/s "
+        "| compile s | CG it./projection | substeps | peak RSS MB |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     body = "".join(
-        f"| {r['dim']}D | {r['grid']} | {r['particles']:,} | {r['ms_per_step']:.2f} "
+        f"| {r['dim']}D | {r['grid']} | {r['transfer_kernels']} | {r['particles']:,} "
+        f"| {r['ms_per_step']:.2f} "
         f"| {r['particle_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['cg_iterations']:.0f} "
         f"| {r['substeps']:.1f} | {r['peak_rss_mb']:.0f} |\n"
         for r in rows
@@ -120,6 +125,13 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--sizes", nargs="+", default=list(DEFAULT_SIZES), help="cases as DIM:RESOLUTION"
     )
+    parser.add_argument(
+        "--transfer-kernels",
+        nargs="+",
+        default=["native"],
+        choices=["native", "xla"],
+        help="Config.transfer_kernels to run each size with (several: an A/B)",
+    )
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--out", default=os.path.join(HERE, "results", "benchmark.md"))
@@ -127,17 +139,17 @@ def main(argv=None) -> int:
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: run one case
     args = parser.parse_args(argv)
     if args.case:
-        dim, resolution = map(int, args.case.split(":"))
-        print(json.dumps(run_case(dim, resolution, args.steps, args.warmup)))
+        dim, resolution, kernels = args.case.split(":")
+        print(json.dumps(run_case(int(dim), int(resolution), args.steps, args.warmup, kernels)))
         return 0
     rows = []
-    for size in args.sizes:
+    for size, kernels in ((s, k) for s in args.sizes for k in args.transfer_kernels):
         result = subprocess.run(
             [
                 sys.executable,
                 __file__,
                 "--case",
-                size,
+                f"{size}:{kernels}",
                 "--steps",
                 str(args.steps),
                 "--warmup",
@@ -151,7 +163,7 @@ def main(argv=None) -> int:
         row = json.loads(result.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(
-            f"{row['dim']}D {row['grid']:>10}: {row['particles']:>8,} particles "
+            f"{row['dim']}D {row['grid']:>10} {kernels:>6}: {row['particles']:>8,} particles "
             f"{row['ms_per_step']:8.2f} ms/step {row['particle_steps_per_s']:10.3g} p-steps/s "
             f"compile {row['compile_s']:5.1f} s  CG {row['cg_iterations']:5.0f}  "
             f"RSS {row['peak_rss_mb']:6.0f} MB",

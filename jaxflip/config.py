@@ -23,6 +23,7 @@ WALL_RESPONSES = ("reflect", "thesis")
 TRANSFERS = ("flip", "apic")
 COLLIDER_RESPONSES = ("thesis", "reflect", "slip")
 COLLIDER_FACES = ("fractional", "binary")
+TRANSFER_KERNELS = ("native", "xla")
 MIN_CELLS_PER_AXIS = 4
 
 
@@ -127,6 +128,12 @@ class Config:
         pressure solve (Batty et al. 2007); "binary" - cells whose centre is inside a collider
         are solid (a voxelised collision field).
       collider_margin: particles are pushed this many cells outside the colliders' surface.
+      transfer_kernels: how the hat-kernel transfers between particles and grid run (the
+        P2G splat, the G2P and advection interpolations, the particle density): "native"
+        (the default) - compiled C++ kernels on CPU runs (`jaxflip.native`, built on first
+        use with the system compiler; XLA with one warning where they cannot be built, and
+        always on other platforms); "xla" - XLA's scatter-add and gather. The same sums up
+        to float rounding; derivatives are XLA's either way.
     """
 
     dim: int
@@ -162,6 +169,7 @@ class Config:
     collider_response: str = "thesis"
     collider_faces: str = "fractional"
     collider_margin: float = 0.01
+    transfer_kernels: str = "native"
 
     def __post_init__(self):
         dim = check_dim(self.dim)
@@ -268,6 +276,7 @@ class Config:
             "collider_margin",
             check_finite_number("collider_margin", self.collider_margin, low=0.0, high=0.5),
         )
+        check_choice("transfer_kernels", self.transfer_kernels, TRANSFER_KERNELS)
 
     @property
     def domain_size(self) -> tuple[float, ...]:

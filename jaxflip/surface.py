@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxflip import grid
+from jaxflip import grid, native
 from jaxflip.config import Config
 
 
@@ -104,9 +104,9 @@ def liquid_sdf(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarra
 def particle_density(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
     """[*shape] particles near each cell centre (hat-weighted) over `particles_per_cell`:
     about 1 in liquid seeded at the nominal density, more where particles crowd."""
-    stencil = grid.cell_stencil(x, config)
-    rho = grid.scatter(alive.astype(x.dtype), stencil) / config.particles_per_cell
-    return rho.reshape(config.shape)
+    offset = (grid.CELL_OFFSET,) * config.dim
+    count = native.splat(x, alive.astype(x.dtype), config, config.shape, offset)
+    return (count / config.particles_per_cell).reshape(config.shape)
 
 
 def surrounded(full: jnp.ndarray) -> jnp.ndarray:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxflip import grid, rows
+from jaxflip import grid, native, rows
 from jaxflip.config import Config
 
 MACVelocity = tuple[jnp.ndarray, ...]
@@ -49,10 +49,12 @@ def p2g(
         u, valid = [], []
         for axis in range(config.dim):
             lattice = grid.face_shape(config.shape, axis)
-            stencil = grid.face_stencil(x, config, axis)
             if affine is None:
-                splat = grid.scatter(jnp.stack([mass * v[:, axis], mass], axis=1), stencil)
+                values = jnp.stack([mass * v[:, axis], mass], axis=1)
+                offset = grid.face_offset(config.dim, axis)
+                splat = native.splat(x, values, config, lattice, offset)
             else:
+                stencil = grid.face_stencil(x, config, axis)
                 contributions = tuple(
                     (w * mass)[:, None]
                     * jnp.stack(
@@ -79,8 +81,8 @@ def sample_velocity(u: MACVelocity, x: jnp.ndarray, config: Config) -> jnp.ndarr
     """[N, d] velocity of the MAC field `u` interpolated at positions `x` [m]."""
     components = []
     for axis in range(config.dim):
-        stencil = grid.face_stencil(x, config, axis)
-        components.append(grid.gather(u[axis].reshape(-1), stencil))
+        lattice, offset = grid.face_shape(config.shape, axis), grid.face_offset(config.dim, axis)
+        components.append(native.interpolate(x, u[axis].reshape(-1), config, lattice, offset))
     return jnp.stack(components, axis=1)
 
 
@@ -107,9 +109,21 @@ def g2p(
     with jax.named_scope("g2p"):
         pic, change = [], []
         for axis in range(config.dim):
-            stencil = grid.face_stencil(x, config, axis)
-            pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
-            change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
+            lattice = grid.face_shape(config.shape, axis)
+            offset = grid.face_offset(config.dim, axis)
+            if config.transfer_kernels == "native":
+                # One pass over the points per axis: the new velocity and its change as the
+                # two channels of one field.
+                field = jnp.stack(
+                    [u_new[axis].reshape(-1), (u_new[axis] - u_old[axis]).reshape(-1)], axis=1
+                )
+                sampled = native.interpolate(x, field, config, lattice, offset)
+                pic.append(sampled[:, 0])
+                change.append(sampled[:, 1])
+            else:
+                stencil = grid.face_stencil(x, config, axis)
+                pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
+                change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
         u_pic = jnp.stack(pic, axis=1)
         v_flip = v + jnp.stack(change, axis=1)
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic

@@ -1,0 +1,218 @@
+"""The particle-grid transfers of the hat kernel as compiled CPU kernels, with XLA's derivatives.
+
+XLA:CPU turns `grid.scatter` and `grid.gather` into 2^d scatter-add or gather loops that each
+re-read the stencil's index and weight arrays; at 3D 64^3 the dam break's P2G took ~26 ms of
+a ~95 ms step that way. `hat_kernel.cc` computes the same sums in one pass over the points,
+on two threads for large inputs (experiments/results/performance.md, section 9, has the
+numbers).
+
+How it is used:
+
+- `splat(x, values, config, lattice_shape, offset)` is `grid.scatter(values,
+  grid.hat_stencil(x, ...))` and `interpolate(x, field, ...)` is `grid.gather(field, ...)`.
+  With `Config.transfer_kernels == "native"`, float32 or float64 and 1-4 channels they call
+  the kernel on the CPU (`lax.platform_dependent`: any other platform lowers the XLA
+  expression); otherwise the XLA expression.
+- Derivatives never go through the kernel: a `custom_jvp` takes the tangent of the XLA
+  expression, so forward mode, reverse mode and the finite-difference tests see exactly the
+  XLA derivative, and the kernel only replaces the value.
+- The kernel is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
+  against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default
+  `~/.cache/jaxflip`), keyed by a hash of the source, the flags and the jaxlib version, so
+  it is built once per machine and environment (~3 s). Where it cannot be built the XLA
+  path is used with one `RuntimeWarning` naming the reason; `JAXFLIP_NATIVE=0` turns the
+  kernel off without a warning.
+
+The two paths agree to float rounding (the sums are taken in a different order): see
+tests/test_native.py.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import pathlib
+import subprocess
+import tempfile
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxflip import grid
+from jaxflip.config import Config
+
+SOURCE = pathlib.Path(__file__).with_name("hat_kernel.cc")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
+TARGETS = {
+    np.dtype(np.float32): {"splat": "JaxflipHatSplatF32", "gather": "JaxflipHatGatherF32"},
+    np.dtype(np.float64): {"splat": "JaxflipHatSplatF64", "gather": "JaxflipHatGatherF64"},
+}
+MAX_CHANNELS = 4
+
+
+class NativeBuildError(RuntimeError):
+    """The C++ splat kernel could not be compiled or loaded."""
+
+
+def cache_dir() -> pathlib.Path:
+    """Where built kernels are kept: `$JAXFLIP_CACHE_DIR`, else `~/.cache/jaxflip`."""
+    configured = os.environ.get("JAXFLIP_CACHE_DIR")
+    return pathlib.Path(configured) if configured else pathlib.Path.home() / ".cache" / "jaxflip"
+
+
+def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
+    """Compile `hat_kernel.cc` into `directory` (unless already there); returns the .so path.
+
+    The library is written to a temporary name and renamed into place, so processes that
+    build at the same time never load a half-written file.
+
+    Raises:
+      NativeBuildError: the compiler is missing or failed (its last output lines included).
+    """
+    import jaxlib
+
+    include = jax.ffi.include_dir()
+    key = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), jaxlib.__version__.encode()):
+        key.update(part)
+    target = directory / f"hat_kernel-{key.hexdigest()[:16]}.so"
+    if target.exists():
+        return target
+    directory.mkdir(parents=True, exist_ok=True)
+    handle, partial = tempfile.mkstemp(dir=directory, suffix=".so.tmp")
+    os.close(handle)
+    command = [compiler, *FLAGS, f"-I{include}", str(SOURCE), "-o", partial]
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        os.unlink(partial)
+        raise NativeBuildError(f"{compiler!r} could not be run: {error}") from None
+    if result.returncode != 0:
+        os.unlink(partial)
+        tail = "\n".join(result.stderr.strip().splitlines()[-5:])
+        raise NativeBuildError(f"{' '.join(command)} failed:\n{tail}")
+    os.replace(partial, target)
+    return target
+
+
+@functools.cache
+def _registered() -> str | None:
+    """Build, load and register the kernel once per process; None, or why it is unavailable."""
+    if os.environ.get("JAXFLIP_NATIVE", "1") == "0":
+        return "turned off by JAXFLIP_NATIVE=0"
+    try:
+        library = ctypes.cdll.LoadLibrary(str(build(cache_dir(), os.environ.get("CXX", "c++"))))
+        for name in (name for names in TARGETS.values() for name in names.values()):
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, name)), "cpu")
+    except (NativeBuildError, OSError, AttributeError) as error:
+        return str(error)
+    return None
+
+
+def available() -> bool:
+    """Whether the compiled kernel is usable in this process (builds it on first call)."""
+    return _registered() is None
+
+
+@functools.cache
+def _warn_unavailable(reason: str) -> None:
+    if not reason.startswith("turned off"):
+        warnings.warn(
+            "jaxflip: the native transfer kernels are unavailable, XLA's scatter and gather "
+            f"are used instead (Config.transfer_kernels='xla' silences this). Reason: {reason}",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+
+
+def reference(kind: str, x, data, config: Config, lattice_shape, offset) -> jnp.ndarray:
+    """The XLA expression: `grid.scatter` ("splat") or `grid.gather` ("gather") with the hat
+    stencil of `x` on the lattice."""
+    stencil = grid.hat_stencil(x, config, lattice_shape, offset)
+    return grid.scatter(data, stencil) if kind == "splat" else grid.gather(data, stencil)
+
+
+def splat(x, values, config: Config, lattice_shape, offset) -> jnp.ndarray:
+    """Hat-weighted sums of per-point values on the lattice nodes.
+
+    Args:
+      x: [N, d] positions [m].
+      values: [N, C] (or [N]) per-point quantities (any units).
+      lattice_shape: nodes per axis; offset: node 0 relative to `config.origin`, in cells
+        (as in `grid.hat_stencil`).
+
+    Returns: [M, C] (or [M]), M = prod(lattice_shape): sum_p w_pk values_p per node k.
+    """
+    return _dispatch("splat", x, values, config, lattice_shape, offset)
+
+
+def interpolate(x, field, config: Config, lattice_shape, offset) -> jnp.ndarray:
+    """A lattice field interpolated at points with the hat kernel.
+
+    Args:
+      x: [N, d] positions [m].
+      field: [M, C] (or [M]), the lattice array with its nodes flattened row-major.
+      lattice_shape, offset: as in `splat`.
+
+    Returns: [N, C] (or [N]): sum_k w_pk field_k per point p.
+    """
+    return _dispatch("gather", x, field, config, lattice_shape, offset)
+
+
+def _dispatch(kind, x, data, config, lattice_shape, offset):
+    if data.ndim == 1:  # one channel: XLA's expression stays the 1D scatter or gather
+        if config.transfer_kernels != "native":
+            return reference(kind, x, data, config, lattice_shape, offset)
+        return _dispatch(kind, x, data[:, None], config, lattice_shape, offset)[:, 0]
+    usable = (
+        config.transfer_kernels == "native"
+        and data.ndim == 2
+        and 1 <= data.shape[1] <= MAX_CHANNELS
+        and x.dtype == data.dtype
+        and x.dtype in TARGETS
+    )
+    if not usable:
+        return reference(kind, x, data, config, lattice_shape, offset)
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return reference(kind, x, data, config, lattice_shape, offset)
+    return _native(kind, x, data, config, tuple(lattice_shape), tuple(offset))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3, 4, 5))
+def _native(kind, x, data, config, lattice_shape, offset):
+    def kernel(x, data):
+        rows = int(np.prod(lattice_shape)) if kind == "splat" else x.shape[0]
+        result = jax.ShapeDtypeStruct((rows, data.shape[1]), x.dtype)
+        target = TARGETS[np.dtype(x.dtype)][kind]
+        call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
+        return call(
+            x,
+            data,
+            shape=np.asarray(lattice_shape, np.int64),
+            origin=np.asarray(config.origin, np.float64),
+            offset=np.asarray(offset, np.float64),
+            dx=float(config.dx),
+        )
+
+    def xla(x, data):
+        return reference(kind, x, data, config, lattice_shape, offset)
+
+    # The kernel is registered for the CPU only; elsewhere the XLA expression is lowered.
+    return jax.lax.platform_dependent(x, data, cpu=kernel, default=xla)
+
+
+@_native.defjvp
+def _native_jvp(kind, config, lattice_shape, offset, primals, tangents):
+    # The value from the kernel, the tangent from the XLA expression (whose own value is
+    # then unused and removed by XLA's dead-code elimination under jit).
+    value = _native(kind, *primals, config, lattice_shape, offset)
+    _, tangent = jax.jvp(
+        lambda x, d: reference(kind, x, d, config, lattice_shape, offset), primals, tangents
+    )
+    return value, tangent

@@ -1,0 +1,171 @@
+"""The compiled transfer kernels: XLA's sums, XLA's derivatives, and a clear fallback."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflip
+from jaxflip import advect, grid, native, transfer
+from jaxflip.config import Config
+
+pytestmark = pytest.mark.skipif(
+    not native.available(), reason=f"native kernel unavailable: {native._registered()}"
+)
+
+
+def _config(dim, kernel="native"):
+    return Config(dim=dim, shape=(8, 9, 10)[:dim], dx=0.125, dt=0.01, transfer_kernels=kernel)
+
+
+def _points(config, rng, n, dtype):
+    """Points all over the domain and beyond it (clamped), a NaN, and exact node hits."""
+    size = np.asarray(config.domain_size)
+    x = rng.uniform(-0.2, 1.2, size=(n, config.dim)) * size
+    x[:8] = np.round(x[:8] / config.dx) * config.dx  # on lattice nodes: f = 0 exactly
+    x[8] = size  # the upper corner: the top node gets the whole weight
+    return jnp.asarray(x, dtype)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("channels", [1, 2, 4])
+@pytest.mark.parametrize("kind", ["splat", "gather"])
+def test_the_native_kernels_compute_what_xla_computes(kind, dim, dtype, channels, rng):
+    config = _config(dim)
+    tolerance = 1e-5 if dtype == jnp.float32 else 1e-12
+    operation = native.splat if kind == "splat" else native.interpolate
+    compiled = jax.jit(operation, static_argnums=(2, 3, 4))
+    # 70k points takes the two-thread path, 500 the one-thread path.
+    for n in (500, 70_000):
+        x = _points(config, rng, n, dtype)
+        for axis in range(dim):
+            lattice = grid.face_shape(config.shape, axis)
+            offset = grid.face_offset(dim, axis)
+            rows = n if kind == "splat" else int(np.prod(lattice))
+            data = jnp.asarray(rng.normal(size=(rows, channels)), dtype)
+            ours = compiled(x, data, config, lattice, offset)
+            xla = native.reference(kind, x, data, config, lattice, offset)
+            assert ours.dtype == dtype and ours.shape == xla.shape
+            scale = float(jnp.max(jnp.abs(xla)))
+            np.testing.assert_allclose(ours, xla, rtol=0, atol=tolerance * scale)
+
+
+def test_a_nan_position_keeps_every_write_in_bounds(rng):
+    config = _config(3)
+    x = np.array(_points(config, rng, 100, jnp.float64))
+    x[5] = np.nan
+    values = jnp.ones((100, 1))
+    ours = native.splat(jnp.asarray(x), values, config, config.shape, (0.5,) * 3)
+    # The NaN point lands on node 0 with a finite weight; every other point counts in full.
+    np.testing.assert_allclose(float(jnp.sum(ours)), 100.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_transfer_derivatives_are_the_xla_derivatives(dim, rng):
+    """P2G, then G2P and the RK2 advection sample through the result: value, reverse and
+    forward derivatives with either kernel, and central differences."""
+    native_config, xla_config = _config(dim), _config(dim, "xla")
+    size = np.asarray(native_config.domain_size)
+    x = jnp.asarray(rng.uniform(0.05, 0.95, size=(300, dim)) * size)
+    v = jnp.asarray(rng.normal(size=(300, dim)))
+    alive = jnp.asarray(rng.uniform(size=300) > 0.1)
+    lattices = [grid.face_shape(native_config.shape, a) for a in range(dim)]
+    weights = [jnp.asarray(rng.normal(size=lattice)) for lattice in lattices]
+
+    def loss(config):
+        def f(x, v, flip_ratio):
+            u, _ = transfer.p2g(x, v, alive, config)
+            u_new = tuple(0.8 * ua + 0.1 * jnp.sin(ua) for ua in u)
+            v_new, u_pic = transfer.g2p(x, v, alive, u, u_new, flip_ratio, config)
+            x_new = advect.advect(x, alive, u_new, u_pic, v_new, 0.01, config)
+            grid_part = sum(jnp.sum(w * ua) for w, ua in zip(weights, u, strict=True))
+            return grid_part + jnp.sum(v_new**2) + jnp.sum(jnp.sin(3.0 * x_new))
+
+        return f
+
+    args = (x, v, 0.9)
+    np.testing.assert_allclose(loss(native_config)(*args), loss(xla_config)(*args), rtol=1e-12)
+    ours = jax.grad(loss(native_config), argnums=(0, 1, 2))(*args)
+    xla = jax.grad(loss(xla_config), argnums=(0, 1, 2))(*args)
+    for a, b in zip(ours, xla, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
+    tangents = (
+        jnp.asarray(rng.normal(size=x.shape)),
+        jnp.asarray(rng.normal(size=v.shape)),
+        0.3,
+    )
+    _, forward = jax.jvp(loss(native_config), args, tangents)
+    _, forward_xla = jax.jvp(loss(xla_config), args, tangents)
+    np.testing.assert_allclose(forward, forward_xla, rtol=1e-10)
+    # And the derivative is a derivative: central differences along the tangent.
+    h = 1e-6
+    plus = loss(native_config)(*(a + h * t for a, t in zip(args, tangents, strict=True)))
+    minus = loss(native_config)(*(a - h * t for a, t in zip(args, tangents, strict=True)))
+    np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
+
+
+def test_the_native_splat_vmaps(rng):
+    config = _config(2)
+    x = jnp.asarray(rng.uniform(0, 1, size=(3, 200, 2)))
+    values = jnp.asarray(rng.normal(size=(3, 200, 2)))
+    lattice = grid.face_shape(config.shape, 0)
+    offset = grid.face_offset(2, 0)
+    batched = jax.vmap(lambda x, v: native.splat(x, v, config, lattice, offset))(x, values)
+    for b in range(3):
+        one = native.reference("splat", x[b], values[b], config, lattice, offset)
+        np.testing.assert_allclose(batched[b], one, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_dam_break_runs_the_same_with_either_splat(dim):
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 10)
+    states = []
+    for kernel in ("native", "xla"):
+        step = jaxflip.make_step(scene.config.replace(transfer_kernels=kernel))
+        state = scene.state
+        for _ in range(10):
+            state = step(state, scene.params)
+        states.append(state)
+    np.testing.assert_allclose(states[0].x, states[1].x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(states[0].v, states[1].v, rtol=0, atol=1e-8)
+
+
+def test_an_unavailable_kernel_falls_back_to_xla_with_one_warning(monkeypatch, rng):
+    monkeypatch.setattr(native, "_registered", lambda: "no compiler on this test's machine")
+    config = _config(2)
+    x = jnp.asarray(rng.uniform(0, 1, size=(50, 2)))
+    values = jnp.ones((50, 2))
+    with pytest.warns(RuntimeWarning, match="no compiler on this test's machine"):
+        out = native.splat(x, values, config, config.shape, (0.5, 0.5))
+    np.testing.assert_array_equal(
+        out, native.reference("splat", x, values, config, config.shape, (0.5, 0.5))
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the second call is silent
+        native.splat(x, values, config, config.shape, (0.5, 0.5))
+
+
+def test_a_failing_compiler_is_reported_with_its_output(tmp_path):
+    with pytest.raises(native.NativeBuildError, match="could not be run"):
+        native.build(tmp_path, "/nonexistent/c++")
+    fake = tmp_path / "fake-cxx"
+    fake.write_text("#!/bin/sh\necho 'fatal: this compiler refuses' >&2\nexit 3\n")
+    fake.chmod(0o755)
+    with pytest.raises(native.NativeBuildError, match="this compiler refuses"):
+        native.build(tmp_path, str(fake))
+    assert not list(tmp_path.glob("*.so*"))  # no half-written library left behind
+
+
+def test_the_built_library_is_reused(tmp_path):
+    first = native.build(tmp_path, "c++")
+    stamp = first.stat().st_mtime_ns
+    assert native.build(tmp_path, "/nonexistent/c++") == first  # no compiler needed now
+    assert first.stat().st_mtime_ns == stamp
+
+
+def test_transfer_kernels_is_validated():
+    with pytest.raises(ValueError, match="transfer_kernels"):
+        _config(2, "cuda")
