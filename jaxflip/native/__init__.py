@@ -18,10 +18,10 @@ How it is used:
   XLA derivative, and the kernel only replaces the value.
 - The kernel is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
   against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default
-  `~/.cache/jaxflip`), keyed by a hash of the source, the flags and the jaxlib version, so
-  it is built once per machine and environment (~3 s). Where it cannot be built the XLA
-  path is used with one `RuntimeWarning` naming the reason; `JAXFLIP_NATIVE=0` turns the
-  kernel off without a warning.
+  `~/.cache/jaxflip`) for this CPU, keyed by a hash of the source, the flags, the jaxlib
+  version and the CPU's features, so it is built once per machine and environment (~3 s).
+  Where it cannot be built the XLA path is used with one `RuntimeWarning` naming the
+  reason; `JAXFLIP_NATIVE=0` turns the kernel off without a warning.
 
 The two paths agree to float rounding (the sums are taken in a different order): see
 tests/test_native.py.
@@ -34,6 +34,7 @@ import functools
 import hashlib
 import os
 import pathlib
+import platform
 import subprocess
 import tempfile
 import warnings
@@ -47,6 +48,7 @@ from jaxflip.config import Config
 
 SOURCE = pathlib.Path(__file__).with_name("hat_kernel.cc")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
+TUNED_FLAGS = ("-march=native",)
 TARGETS = {
     np.dtype(np.float32): {"splat": "JaxflipHatSplatF32", "gather": "JaxflipHatGatherF32"},
     np.dtype(np.float64): {"splat": "JaxflipHatSplatF64", "gather": "JaxflipHatGatherF64"},
@@ -64,28 +66,58 @@ def cache_dir() -> pathlib.Path:
     return pathlib.Path(configured) if configured else pathlib.Path.home() / ".cache" / "jaxflip"
 
 
+def _cpu_signature() -> str:
+    """What `-march=native` depends on: the CPU's feature flags (Linux), else its name."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith(("flags", "Features")):
+                    return line
+    except OSError:
+        pass
+    return f"{platform.machine()} {platform.processor()}"
+
+
 def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
     """Compile `hat_kernel.cc` into `directory` (unless already there); returns the .so path.
 
-    The library is written to a temporary name and renamed into place, so processes that
-    build at the same time never load a half-written file.
+    It is built for this CPU (`-march=native`: the gather measured 2-3x faster with the
+    vector units and instructions of the machine than for baseline x86-64), falling back
+    to portable flags where the compiler refuses that. The file name hashes the source,
+    the flags, the jaxlib version and the CPU's feature flags, so a cache shared between
+    machines never hands one a library built for another. The library is written to a
+    temporary name and renamed into place, so processes that build at the same time never
+    load a half-written file.
 
     Raises:
       NativeBuildError: the compiler is missing or failed (its last output lines included).
     """
     import jaxlib
 
-    include = jax.ffi.include_dir()
-    key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), jaxlib.__version__.encode()):
-        key.update(part)
-    target = directory / f"hat_kernel-{key.hexdigest()[:16]}.so"
-    if target.exists():
-        return target
+    attempts = []
+    for flags in ((*FLAGS, *TUNED_FLAGS), FLAGS):
+        key = hashlib.sha256()
+        for part in (SOURCE.read_bytes(), " ".join(flags), jaxlib.__version__, _cpu_signature()):
+            key.update(part if isinstance(part, bytes) else part.encode())
+        attempts.append((flags, directory / f"hat_kernel-{key.hexdigest()[:16]}.so"))
+    for _, target in attempts:
+        if target.exists():
+            return target
     directory.mkdir(parents=True, exist_ok=True)
-    handle, partial = tempfile.mkstemp(dir=directory, suffix=".so.tmp")
+    error = None
+    for flags, target in attempts:
+        try:
+            _compile(compiler, flags, target)
+            return target
+        except NativeBuildError as failure:
+            error = failure
+    raise error
+
+
+def _compile(compiler: str, flags, target: pathlib.Path) -> None:
+    handle, partial = tempfile.mkstemp(dir=target.parent, suffix=".so.tmp")
     os.close(handle)
-    command = [compiler, *FLAGS, f"-I{include}", str(SOURCE), "-o", partial]
+    command = [compiler, *flags, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", partial]
     try:
         result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     except (OSError, subprocess.TimeoutExpired) as error:
@@ -96,7 +128,6 @@ def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
         tail = "\n".join(result.stderr.strip().splitlines()[-5:])
         raise NativeBuildError(f"{' '.join(command)} failed:\n{tail}")
     os.replace(partial, target)
-    return target
 
 
 @functools.cache

@@ -26,6 +26,7 @@ struct Lattice {
   int64_t nodes;
 };
 
+// The stencil of one point: 2^d node indices and weights.
 template <typename T, int D>
 struct Stencil {
   int64_t index[1 << D];
@@ -33,8 +34,8 @@ struct Stencil {
 };
 
 template <typename T, int D>
-inline void hat_stencil(const T* x, const T* origin, T dx, const T* offset, const Lattice& lat,
-                        Stencil<T, D>* st) {
+inline void point_stencil(const T* x, const T* origin, T dx, const T* offset,
+                          const Lattice& lat, Stencil<T, D>* st) {
   int64_t base = 0;
   T f[D];
   for (int k = 0; k < D; ++k) {
@@ -63,6 +64,57 @@ inline void hat_stencil(const T* x, const T* origin, T dx, const T* offset, cons
   }
 }
 
+// The same stencils for up to kBlock consecutive points, corner-major, computed in
+// branch-free loops over the points that the compiler vectorises. The splat, whose cost is
+// mostly this arithmetic, measured ~20 % faster with it (3D 64^3); the gather, whose loads
+// overlap the arithmetic of the next point, ~40 % slower, so it keeps `point_stencil`.
+constexpr int kBlock = 64;
+
+template <typename T, int D>
+struct Block {
+  int64_t index[1 << D][kBlock];
+  T weight[1 << D][kBlock];
+};
+
+template <typename T, int D>
+inline void block_stencil(const T* __restrict x, int count, const T* origin, T dx,
+                          const T* offset, const Lattice& lat, Block<T, D>* __restrict st) {
+  T f[D][kBlock];
+  int64_t base[kBlock];
+  for (int p = 0; p < count; ++p) base[p] = 0;
+  for (int k = 0; k < D; ++k) {
+    const T top = static_cast<T>(lat.n[k] - 1);
+    const int64_t top_base = lat.n[k] - 2;
+    for (int p = 0; p < count; ++p) {
+      T s = (x[p * D + k] - origin[k]) / dx - offset[k];
+      // Written so that NaN lands on 0 (both comparisons false): every index stays in
+      // bounds.
+      s = s > T(0) ? s : T(0);
+      s = s < top ? s : top;
+      // s >= 0, so truncation is floor.
+      int64_t b = static_cast<int64_t>(s);
+      b = b < top_base ? b : top_base;
+      f[k][p] = s - static_cast<T>(b);
+      base[p] += b * lat.stride[k];
+    }
+  }
+  for (int c = 0; c < (1 << D); ++c) {
+    int64_t shift = 0;
+    for (int k = 0; k < D; ++k) {
+      shift += ((c >> (D - 1 - k)) & 1) ? lat.stride[k] : 0;  // itertools.product order
+    }
+    for (int p = 0; p < count; ++p) st->index[c][p] = base[p] + shift;
+    for (int p = 0; p < count; ++p) {
+      T w = T(1);
+      for (int k = 0; k < D; ++k) {
+        const T factor = ((c >> (D - 1 - k)) & 1) ? f[k][p] : T(1) - f[k][p];
+        w = k == 0 ? factor : w * factor;
+      }
+      st->weight[c][p] = w;
+    }
+  }
+}
+
 constexpr int64_t kMinPointsPerThread = 32768;
 
 // Adds the points [begin, end) into `out` ([nodes, C], already initialised). C is a
@@ -71,22 +123,23 @@ template <typename T, int D, int C>
 void splat_range(const T* __restrict x, const T* __restrict values, int64_t begin,
                  int64_t end, const T* origin, T dx, const T* offset, const Lattice& lat,
                  T* __restrict out) {
-  Stencil<T, D> st;
-  for (int64_t p = begin; p < end; ++p) {
-    hat_stencil<T, D>(x + p * D, origin, dx, offset, lat, &st);
-    T v[C];
-    for (int j = 0; j < C; ++j) v[j] = values[p * C + j];
-    for (int c = 0; c < (1 << D); ++c) {
-      T* node = out + st.index[c] * C;
-      for (int j = 0; j < C; ++j) node[j] += st.weight[c] * v[j];
+  Block<T, D> st;
+  for (int64_t first = begin; first < end; first += kBlock) {
+    const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
+    block_stencil<T, D>(x + first * D, count, origin, dx, offset, lat, &st);
+    for (int p = 0; p < count; ++p) {
+      const T* v = values + (first + p) * C;
+      for (int c = 0; c < (1 << D); ++c) {
+        T* node = out + st.index[c][p] * C;
+        for (int j = 0; j < C; ++j) node[j] += st.weight[c][p] * v[j];
+      }
     }
   }
 }
 
 // Large inputs: the two halves of the points go to two threads and two buffers, summed at
-// the end. A scatter's cost is its dependent read-modify-write per corner, which does not
-// vectorise, so a second core is the lever; below ~64k points a thread start (~50 us) is
-// not worth it.
+// the end (the scatter's read-modify-writes would race in one buffer); below ~64k points
+// a thread start (~50 us) and the extra buffer are not worth it.
 template <typename T, int D, int C>
 void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T dx,
                 const T* offset, const Lattice& lat, T* out) {
@@ -106,16 +159,17 @@ void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T 
   for (int64_t i = 0; i < size; ++i) out[i] += second[i];
 }
 
-// Interpolation, the transpose of the splat: out[p] = sum_c w_pc field[node_pc]. The
-// per-point sums are kept in registers (accumulating through `out`, which the compiler must
-// assume may alias `field`, chains every corner through a store and a reload, ~2x slower).
+// Interpolation, the transpose of the splat: out[p] = sum_c w_pc field[node_pc], summed over
+// the corners in grid.gather's order. The per-point sums stay in registers (accumulating
+// through `out`, which the compiler must assume may alias `field`, chains every corner
+// through a store and a reload).
 template <typename T, int D, int C>
 void gather_range(const T* __restrict x, const T* __restrict field, int64_t begin,
                   int64_t end, const T* origin, T dx, const T* offset, const Lattice& lat,
                   T* __restrict out) {
   Stencil<T, D> st;
   for (int64_t p = begin; p < end; ++p) {
-    hat_stencil<T, D>(x + p * D, origin, dx, offset, lat, &st);
+    point_stencil<T, D>(x + p * D, origin, dx, offset, lat, &st);
     T sum[C];
     for (int j = 0; j < C; ++j) sum[j] = T(0);
     for (int c = 0; c < (1 << D); ++c) {
