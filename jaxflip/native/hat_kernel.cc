@@ -11,6 +11,7 @@
 // Only values are computed here; jaxflip/native.py gives the call the derivative of the
 // pure-JAX reference.
 #include <cstdint>
+#include <system_error>
 #include <thread>
 #include <vector>
 
@@ -151,9 +152,15 @@ void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T 
   }
   const int64_t half = points / 2;
   std::vector<T> second(static_cast<size_t>(size), T(0));
-  std::thread worker([&] {
-    splat_range<T, D, C>(x, values, half, points, origin, dx, offset, lat, second.data());
-  });
+  std::thread worker;
+  try {
+    worker = std::thread([&] {
+      splat_range<T, D, C>(x, values, half, points, origin, dx, offset, lat, second.data());
+    });
+  } catch (const std::system_error&) {  // no thread to be had: all points on this one
+    splat_range<T, D, C>(x, values, 0, points, origin, dx, offset, lat, out);
+    return;
+  }
   splat_range<T, D, C>(x, values, 0, half, origin, dx, offset, lat, out);
   worker.join();
   for (int64_t i = 0; i < size; ++i) out[i] += second[i];
@@ -189,8 +196,14 @@ void gather_rows(const T* x, const T* field, int64_t points, const T* origin, T 
     return;
   }
   const int64_t half = points / 2;
-  std::thread worker(
-      [&] { gather_range<T, D, C>(x, field, half, points, origin, dx, offset, lat, out); });
+  std::thread worker;
+  try {
+    worker = std::thread(
+        [&] { gather_range<T, D, C>(x, field, half, points, origin, dx, offset, lat, out); });
+  } catch (const std::system_error&) {  // no thread to be had: all points on this one
+    gather_range<T, D, C>(x, field, 0, points, origin, dx, offset, lat, out);
+    return;
+  }
   gather_range<T, D, C>(x, field, 0, half, origin, dx, offset, lat, out);
   worker.join();
 }
