@@ -69,3 +69,17 @@ def test_step_bytes_adds_one_v_cycle_per_multigrid_iteration():
     expected += 24 * (4 * 16 + 2 * 4 * 5)
     assert multigrid["v_cycle"] == pytest.approx(10 * expected * 4)
     assert multigrid["total"] == pytest.approx(jacobi["total"] + multigrid["v_cycle"])
+
+
+def test_the_transfer_kernel_comparison_writes_both_tables(tmp_path):
+    import transfer_kernels
+
+    from jaxflip import native
+
+    if not native.available():
+        pytest.skip(f"native kernel unavailable: {native.unavailable_reason()}")
+    out = tmp_path / "kernels.md"
+    assert transfer_kernels.main(["--sizes", "2:16", "--rounds", "2", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| 2D 16x16 | P2G splat (2 ch.) |" in text
+    assert "## The whole step" in text and "| 2D 16x16 | " in text.split("## The whole step")[1]

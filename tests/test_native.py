@@ -12,7 +12,7 @@ from jaxflip import advect, grid, native, transfer
 from jaxflip.config import Config
 
 pytestmark = pytest.mark.skipif(
-    not native.available(), reason=f"native kernel unavailable: {native._registered()}"
+    not native.available(), reason=f"native kernel unavailable: {native.unavailable_reason()}"
 )
 
 

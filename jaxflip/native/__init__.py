@@ -149,6 +149,11 @@ def available() -> bool:
     return _registered() is None
 
 
+def unavailable_reason() -> str | None:
+    """Why the compiled kernel is not usable here (None when it is)."""
+    return _registered()
+
+
 @functools.cache
 def _warn_unavailable(reason: str) -> None:
     if not reason.startswith("turned off"):
