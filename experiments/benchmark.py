@@ -2,7 +2,7 @@
 
     python experiments/benchmark.py                 # 2D 64^2, 128^2, 256^2 and 3D 32^3, 64^3
     python experiments/benchmark.py --sizes 2:64 3:32 --steps 30 --json
-    python experiments/benchmark.py --transfer-kernels xla native   # A/B, alternating
+    python experiments/benchmark.py --transfer-kernels xla native   # each size with both
     python experiments/benchmark.py --compare phiflow   # side by side with PhiFlow's FLIP
 
 Each case runs in its own subprocess so its peak memory (max resident set size) is its own.

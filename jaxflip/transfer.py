@@ -109,14 +109,14 @@ def g2p(
     with jax.named_scope("g2p"):
         pic, change = [], []
         for axis in range(config.dim):
-            lattice = grid.face_shape(config.shape, axis)
-            offset = grid.face_offset(config.dim, axis)
             if config.transfer_kernels == "native":
                 # One pass over the points per axis: the new velocity and its change as the
-                # two channels of one field.
+                # two channels of one field (for XLA's gather two 1D fields measured faster).
                 field = jnp.stack(
                     [u_new[axis].reshape(-1), (u_new[axis] - u_old[axis]).reshape(-1)], axis=1
                 )
+                lattice = grid.face_shape(config.shape, axis)
+                offset = grid.face_offset(config.dim, axis)
                 sampled = native.interpolate(x, field, config, lattice, offset)
                 pic.append(sampled[:, 0])
                 change.append(sampled[:, 1])

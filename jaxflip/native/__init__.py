@@ -57,7 +57,7 @@ MAX_CHANNELS = 4
 
 
 class NativeBuildError(RuntimeError):
-    """The C++ splat kernel could not be compiled or loaded."""
+    """The C++ transfer kernel could not be compiled or loaded."""
 
 
 def cache_dir() -> pathlib.Path:
