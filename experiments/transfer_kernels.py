@@ -18,6 +18,7 @@ Writes experiments/results/transfer_kernels.md.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -60,7 +61,7 @@ def operations(scene, kernels: str) -> dict:
     def interpolate(x, fields):
         return [native.interpolate(x, f, config, *lat) for f, lat in zip(fields, lattices)]
 
-    one = [jnp.linspace(0.0, 1.0, int(jnp.prod(jnp.asarray(s)))) for s, _ in lattices]
+    one = [jnp.linspace(0.0, 1.0, math.prod(shape)) for shape, _ in lattices]
     two = [jnp.stack([f, 1.0 - f], axis=1) for f in one]
     return {
         "P2G splat (2 ch.)": (jax.jit(splat), (x, v)),

@@ -32,6 +32,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import math
 import os
 import pathlib
 import platform
@@ -223,7 +224,7 @@ def _dispatch(kind, x, data, config, lattice_shape, offset):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3, 4, 5))
 def _native(kind, x, data, config, lattice_shape, offset):
     def kernel(x, data):
-        rows = int(np.prod(lattice_shape)) if kind == "splat" else x.shape[0]
+        rows = math.prod(lattice_shape) if kind == "splat" else x.shape[0]
         result = jax.ShapeDtypeStruct((rows, data.shape[1]), x.dtype)
         target = TARGETS[np.dtype(x.dtype)][kind]
         call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
