@@ -23,7 +23,7 @@ WALL_RESPONSES = ("reflect", "thesis")
 TRANSFERS = ("flip", "apic")
 COLLIDER_RESPONSES = ("thesis", "reflect", "slip")
 COLLIDER_FACES = ("fractional", "binary")
-TRANSFER_KERNELS = ("native", "xla")
+TRANSFER_KERNELS = ("native", "xla")  # also the choices of multigrid_kernel
 MIN_CELLS_PER_AXIS = 4
 
 
@@ -134,6 +134,11 @@ class Config:
         use with the system compiler; XLA with one warning where they cannot be built, and
         always on other platforms); "xla" - XLA's scatter-add and gather. The same sums up
         to float rounding; derivatives are XLA's either way.
+      multigrid_kernel: how the multigrid V-cycle preconditioner runs: "native" (the default)
+        - one compiled C++ call per cycle on CPU runs (`jaxflip.native`, as above); "xla" -
+        the cycle as XLA operations. The same operator up to float rounding, so the same
+        iterations and solution to the solver tolerance; the preconditioner is never
+        differentiated (the adjoint is a second solve).
     """
 
     dim: int
@@ -170,6 +175,7 @@ class Config:
     collider_faces: str = "fractional"
     collider_margin: float = 0.01
     transfer_kernels: str = "native"
+    multigrid_kernel: str = "native"
 
     def __post_init__(self):
         dim = check_dim(self.dim)
@@ -277,6 +283,7 @@ class Config:
             check_finite_number("collider_margin", self.collider_margin, low=0.0, high=0.5),
         )
         check_choice("transfer_kernels", self.transfer_kernels, TRANSFER_KERNELS)
+        check_choice("multigrid_kernel", self.multigrid_kernel, TRANSFER_KERNELS)
 
     @property
     def domain_size(self) -> tuple[float, ...]:

@@ -26,6 +26,11 @@ The hierarchy is rebuilt inside the step from the fine pressure system (cheap re
 Every piece is linear and R is proportional to P^T, with the same smoother before and
 after, so the V-cycle is a fixed symmetric positive definite operator: a valid CG
 preconditioner, and the adjoint solve of `lax.custom_linear_solve` uses it unchanged.
+
+With `Config.multigrid_kernel == "native"` (the default) the hierarchy is still built here,
+but the whole preconditioned CG runs in one compiled call (`jaxflip.native.mgpcg`, see
+`native_solve`): the same cycle down to the coarsest level (no tabulated bottom: in C++
+the tiny levels cost next to nothing), the same iterates up to float rounding.
 """
 
 from __future__ import annotations
@@ -236,12 +241,75 @@ def dense_bottom(
     return start, table
 
 
-def make_preconditioner(system: PressureSystem, sweeps: int = 2, coarsest: int = 4):
-    """The V-cycle preconditioner r -> M^-1 r of `system`."""
-    levels = build_hierarchy(system, coarsest)
+def kernel_levels(levels: list[PressureSystem]) -> list[tuple]:
+    """The hierarchy as the compiled V-cycle takes it: per level (omega / diagonal on the
+    solved cells and 0 elsewhere, the diagonal, the d face coefficients)."""
+    return [
+        (jnp.where(s.fluid, OMEGA / s.diagonal, 0.0), s.diagonal, *s.coefficient) for s in levels
+    ]
+
+
+def make_preconditioner(
+    system: PressureSystem,
+    sweeps: int = 2,
+    coarsest: int = 4,
+    kernel: str = "xla",
+    levels: list[PressureSystem] | None = None,
+):
+    """The V-cycle preconditioner r -> M^-1 r of `system`.
+
+    Args:
+      kernel: "xla" - the cycle as jax.numpy code (`v_cycle`); "native" - the compiled
+        kernel of `jaxflip.native` on the CPU (the same operator up to float rounding; the
+        XLA cycle elsewhere, and where the kernel cannot be built).
+      levels: the hierarchy, when the caller has built it already (`build_hierarchy`).
+    """
+    levels = build_hierarchy(system, coarsest) if levels is None else levels
     bottom = dense_bottom(levels, sweeps)
 
-    def precondition(r):
+    def xla_cycle(r):
         return v_cycle(levels, r, sweeps, bottom=bottom)
 
+    if kernel == "xla":
+        return xla_cycle
+    from jaxflip import native  # native builds on grid and config only
+
+    arrays = kernel_levels(levels)
+
+    def precondition(r):
+        # The tabulated bottom feeds only the XLA branch: where the kernel runs, it is dead
+        # code that XLA removes.
+        return native.v_cycle(r, arrays, sweeps, COARSE_SWEEPS, default=xla_cycle)
+
     return precondition
+
+
+def native_solve(system: PressureSystem, config):
+    """The `solve` of `lax.custom_linear_solve` for `system` with the compiled MGPCG kernel.
+
+    The operator is `system`'s, so the matvec that `custom_linear_solve` passes is only used
+    by the XLA fallback: with `symmetric=True` its transpose solve (reverse mode) and its
+    tangent solves (forward mode) are all solves with this same operator. On platforms
+    other than the CPU, and where the kernel cannot be built, the solve is
+    `projection.conjugate_gradient` with the XLA V-cycle.
+    """
+    from jaxflip import native
+    from jaxflip.projection import SolveInfo, conjugate_gradient
+
+    levels = build_hierarchy(system)
+    precondition = make_preconditioner(system, config.mg_sweeps, levels=levels)
+    arrays = kernel_levels(levels)
+
+    def solve(matvec, rhs):
+        def xla(rhs):
+            x, info = conjugate_gradient(
+                matvec, rhs, precondition, config.cg_tol, config.cg_max_iter
+            )
+            return x, info.iterations, info.residual
+
+        x, iterations, residual = native.mgpcg(
+            rhs, arrays, config.mg_sweeps, COARSE_SWEEPS, config.cg_tol, config.cg_max_iter, xla
+        )
+        return x, SolveInfo(iterations=iterations, residual=residual)
+
+    return solve

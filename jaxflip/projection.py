@@ -22,7 +22,9 @@ The solve is preconditioned conjugate gradients (a multigrid V-cycle by default,
 `multigrid`; or the diagonal, Jacobi) in a `lax.while_loop`, wrapped in
 `lax.custom_linear_solve(..., symmetric=True)`: reverse mode solves one more system with the
 same operator instead of differentiating through the iterations (implicit function theorem),
-so gradients are exact to the solver tolerance and cost one extra solve.
+so gradients are exact to the solver tolerance and cost one extra solve. On the CPU the
+multigrid-preconditioned solve runs as one compiled call by default
+(`Config.multigrid_kernel`, `multigrid.native_solve`); the iteration is the same.
 """
 
 from __future__ import annotations
@@ -284,6 +286,7 @@ def solve_pressure(
 
     Returns: p [*shape] (0 off the fluid cells) and the forward `SolveInfo`.
     """
+    solve = None
     if config.preconditioner == "jacobi":
         inverse_diagonal = 1.0 / system.diagonal
 
@@ -292,7 +295,10 @@ def solve_pressure(
     elif config.preconditioner == "multigrid":
         from jaxflip import multigrid  # multigrid builds on this module
 
-        precondition = multigrid.make_preconditioner(system, sweeps=config.mg_sweeps)
+        if config.multigrid_kernel == "native":
+            solve = multigrid.native_solve(system, config)
+        else:
+            precondition = multigrid.make_preconditioner(system, sweeps=config.mg_sweeps)
     else:
 
         def precondition(r):
@@ -301,8 +307,10 @@ def solve_pressure(
     def matvec(p):
         return apply_pressure_operator(p, system)
 
-    def solve(mv, rhs):
-        return conjugate_gradient(mv, rhs, precondition, config.cg_tol, config.cg_max_iter)
+    if solve is None:
+
+        def solve(mv, rhs):
+            return conjugate_gradient(mv, rhs, precondition, config.cg_tol, config.cg_max_iter)
 
     p, info = lax.custom_linear_solve(matvec, b, solve, symmetric=True, has_aux=True)
     return p, info

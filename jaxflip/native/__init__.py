@@ -1,30 +1,39 @@
-"""The particle-grid transfers of the hat kernel as compiled CPU kernels, with XLA's derivatives.
+"""Compiled CPU kernels for the particle transfers and the pressure solve, with XLA's derivatives.
 
-XLA:CPU turns `grid.scatter` and `grid.gather` into 2^d scatter-add or gather loops that each
-re-read the stencil's index and weight arrays; at 3D 64^3 the dam break's P2G took ~26 ms of
-a ~95 ms step that way. `hat_kernel.cc` computes the same sums in one pass over the points,
-on two threads for large inputs (experiments/results/performance.md, section 9, has the
-numbers).
+Two sources, built into one library:
 
-How it is used:
+- `hat_kernel.cc`, the hat-kernel transfers. XLA:CPU turns `grid.scatter` and `grid.gather`
+  into 2^d scatter-add or gather loops that each re-read the stencil's index and weight
+  arrays; at 3D 64^3 the dam break's P2G took ~26 ms of a ~95 ms step that way. The kernel
+  computes the same sums in one pass over the points, on two threads for large inputs
+  (experiments/results/performance.md, section 9).
+- `vcycle_kernel.cc`, the multigrid V-cycle of `jaxflip.multigrid` and the whole MGPCG
+  iteration of `projection.conjugate_gradient` around it. XLA runs the cycle as dozens of
+  small loops per level, each a pass over memory; after the transfers it was more than half
+  of the 3D step (performance.md, section 12).
+
+How they are used:
 
 - `splat(x, values, config, lattice_shape, offset)` is `grid.scatter(values,
   grid.hat_stencil(x, ...))` and `interpolate(x, field, ...)` is `grid.gather(field, ...)`.
   With `Config.transfer_kernels == "native"`, float32 or float64 and 1-4 channels they call
   the kernel on the CPU (`lax.platform_dependent`: any other platform lowers the XLA
-  expression); otherwise the XLA expression.
-- Derivatives never go through the kernel: a `custom_jvp` takes the tangent of the XLA
-  expression, so forward mode, reverse mode and the finite-difference tests see exactly the
-  XLA derivative, and the kernel only replaces the value.
-- The kernel is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
-  against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default
-  `~/.cache/jaxflip`) for this CPU, keyed by a hash of the source, the flags, the jaxlib
-  version and the CPU's features, so it is built once per machine and environment (~3 s).
-  Where it cannot be built the XLA path is used with one `RuntimeWarning` naming the
-  reason; `JAXFLIP_NATIVE=0` turns the kernel off without a warning.
+  expression); otherwise the XLA expression. Derivatives never go through the kernel: a
+  `custom_jvp` takes the tangent of the XLA expression, so forward mode, reverse mode and
+  the finite-difference tests see exactly the XLA derivative.
+- `mgpcg(b, levels, ...)` is the `solve` of the pressure's `lax.custom_linear_solve` with
+  `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
+  levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and
+  forward mode solve one more system with the same operator, by the same kernel.
+- The library is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
+  against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default `~/.cache/jaxflip`)
+  for this CPU, keyed by a hash of the sources, the flags, the jaxlib version and the CPU's
+  features, so it is built once per machine and environment (~5 s). Where it cannot be
+  built the XLA path is used with one `RuntimeWarning` naming the reason; `JAXFLIP_NATIVE=0`
+  turns the kernels off without a warning.
 
-The two paths agree to float rounding (the sums are taken in a different order): see
-tests/test_native.py.
+The two paths agree to float rounding (sums are taken in a different order): see
+tests/test_native.py and tests/test_native_multigrid.py.
 """
 
 from __future__ import annotations
@@ -47,12 +56,25 @@ import numpy as np
 from jaxflip import grid
 from jaxflip.config import Config
 
-SOURCE = pathlib.Path(__file__).with_name("hat_kernel.cc")
+# Compiled together into one library: the particle transfers and the multigrid V-cycle.
+SOURCES = tuple(
+    pathlib.Path(__file__).with_name(name) for name in ("hat_kernel.cc", "vcycle_kernel.cc")
+)
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
 TUNED_FLAGS = ("-march=native",)
 TARGETS = {
-    np.dtype(np.float32): {"splat": "JaxflipHatSplatF32", "gather": "JaxflipHatGatherF32"},
-    np.dtype(np.float64): {"splat": "JaxflipHatSplatF64", "gather": "JaxflipHatGatherF64"},
+    np.dtype(np.float32): {
+        "splat": "JaxflipHatSplatF32",
+        "gather": "JaxflipHatGatherF32",
+        "vcycle": "JaxflipVCycleF32",
+        "mgpcg": "JaxflipMGPCGF32",
+    },
+    np.dtype(np.float64): {
+        "splat": "JaxflipHatSplatF64",
+        "gather": "JaxflipHatGatherF64",
+        "vcycle": "JaxflipVCycleF64",
+        "mgpcg": "JaxflipMGPCGF64",
+    },
 }
 MAX_CHANNELS = 4
 
@@ -80,7 +102,7 @@ def _cpu_signature() -> str:
 
 
 def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
-    """Compile `hat_kernel.cc` into `directory` (unless already there); returns the .so path.
+    """Compile `SOURCES` into one library in `directory` (unless there); returns its path.
 
     It is built for this CPU (`-march=native`: the gather measured 2-3x faster with the
     vector units and instructions of the machine than for baseline x86-64), falling back
@@ -98,9 +120,10 @@ def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
     attempts = []
     for flags in ((*FLAGS, *TUNED_FLAGS), FLAGS):
         key = hashlib.sha256()
-        for part in (SOURCE.read_bytes(), " ".join(flags), jaxlib.__version__, _cpu_signature()):
+        sources = [source.read_bytes() for source in SOURCES]
+        for part in (*sources, " ".join(flags), jaxlib.__version__, _cpu_signature()):
             key.update(part if isinstance(part, bytes) else part.encode())
-        attempts.append((flags, directory / f"hat_kernel-{key.hexdigest()[:16]}.so"))
+        attempts.append((flags, directory / f"kernels-{key.hexdigest()[:16]}.so"))
     for _, target in attempts:
         if target.exists():
             return target
@@ -118,7 +141,7 @@ def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
 def _compile(compiler: str, flags, target: pathlib.Path) -> None:
     handle, partial = tempfile.mkstemp(dir=target.parent, suffix=".so.tmp")
     os.close(handle)
-    command = [compiler, *flags, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", partial]
+    command = [compiler, *flags, f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", partial]
     try:
         result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     except (OSError, subprocess.TimeoutExpired) as error:
@@ -159,8 +182,9 @@ def unavailable_reason() -> str | None:
 def _warn_unavailable(reason: str) -> None:
     if not reason.startswith("turned off"):
         warnings.warn(
-            "jaxflip: the native transfer kernels are unavailable, XLA's scatter and gather "
-            f"are used instead (Config.transfer_kernels='xla' silences this). Reason: {reason}",
+            "jaxflip: the native kernels are unavailable, XLA's scatter, gather and V-cycle "
+            "are used instead (Config.transfer_kernels='xla' and multigrid_kernel='xla' "
+            f"silence this). Reason: {reason}",
             RuntimeWarning,
             stacklevel=4,
         )
@@ -253,3 +277,86 @@ def _native_jvp(kind, config, lattice_shape, offset, primals, tangents):
         lambda x, d: reference(kind, x, d, config, lattice_shape, offset), primals, tangents
     )
     return value, tangent
+
+
+def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, default):
+    """One multigrid V-cycle z = M^-1 r by the compiled kernel (`vcycle_kernel.cc`).
+
+    Args:
+      r: [*shape] residual, float32 or float64.
+      levels: per level, fine to coarse, the tuple (inverse, diagonal, c_0, ..., c_{d-1}):
+        omega / diagonal on the solved cells and 0 elsewhere [*shape_l], the operator's
+        diagonal [*shape_l] and its d face-coefficient arrays [*shape_l + e_a].
+      sweeps, coarse_sweeps: Jacobi sweeps per side of each level, and on the coarsest.
+      default: r -> z, the XLA cycle, lowered on platforms other than the CPU and where the
+        kernel is unusable (with one warning when it could not be built).
+
+    Returns: z [*shape], 0 off the solved cells. Not differentiable (a preconditioner).
+    """
+    if np.dtype(r.dtype) not in TARGETS:
+        return default(r)
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return default(r)
+    arrays = [a for level in levels for a in level]
+    target = TARGETS[np.dtype(r.dtype)]["vcycle"]
+
+    def kernel(r, *arrays):
+        call = jax.ffi.ffi_call(
+            target, jax.ShapeDtypeStruct(r.shape, r.dtype), vmap_method="sequential"
+        )
+        return call(
+            r,
+            *arrays,
+            dim=np.int64(r.ndim),
+            sweeps=np.int64(sweeps),
+            coarse_sweeps=np.int64(coarse_sweeps),
+        )
+
+    return jax.lax.platform_dependent(r, *arrays, cpu=kernel, default=lambda r, *arrays: default(r))
+
+
+def mgpcg(b, levels, sweeps: int, coarse_sweeps: int, tol: float, max_iter: int, default):
+    """Conjugate gradients preconditioned by the V-cycle, all in the compiled kernel.
+
+    The iteration of `projection.conjugate_gradient` with the `v_cycle` preconditioner, from
+    x = 0, stopping at ||r|| <= tol ||b|| or after `max_iter` iterations; the operator is the
+    finest level's (`levels[0]`).
+
+    Args:
+      b: [*shape] right-hand side (0 off the solved cells), float32 or float64.
+      levels, sweeps, coarse_sweeps: as in `v_cycle`.
+      default: b -> (x, iterations, residual), the XLA solve, lowered on platforms other than
+        the CPU and where the kernel is unusable.
+
+    Returns: x [*shape], iterations [] int32, residual [] (relative, b's dtype). Not
+    differentiable: use it as the `solve` of `lax.custom_linear_solve`.
+    """
+    if np.dtype(b.dtype) not in TARGETS:
+        return default(b)
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return default(b)
+    arrays = [a for level in levels for a in level]
+    target = TARGETS[np.dtype(b.dtype)]["mgpcg"]
+
+    def kernel(b, *arrays):
+        results = (
+            jax.ShapeDtypeStruct(b.shape, b.dtype),
+            jax.ShapeDtypeStruct((), jnp.int32),
+            jax.ShapeDtypeStruct((), b.dtype),
+        )
+        call = jax.ffi.ffi_call(target, results, vmap_method="sequential")
+        return call(
+            b,
+            *arrays,
+            dim=np.int64(b.ndim),
+            sweeps=np.int64(sweeps),
+            coarse_sweeps=np.int64(coarse_sweeps),
+            tol=float(tol),
+            max_iter=np.int64(max_iter),
+        )
+
+    return jax.lax.platform_dependent(b, *arrays, cpu=kernel, default=lambda b, *arrays: default(b))

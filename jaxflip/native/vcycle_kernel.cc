@@ -1,0 +1,652 @@
+// One multigrid V-cycle z = M^-1 r of the pressure system: an XLA FFI custom call for the CPU.
+// It computes what jaxflip/multigrid.py's `v_cycle` computes (damped Jacobi smoothing,
+// cell-centred linear prolongation P, restriction 2^(2-d) P^T, Jacobi sweeps on the coarsest
+// level), from the hierarchy `multigrid.build_hierarchy` made, in one call: XLA:CPU runs the
+// same cycle as ~40 small loops per level, each a pass over memory, and at 3D 64^3 the
+// solve was more than half of the step (experiments/results/performance.md, section 12).
+//
+// Arguments: r [*shape], then per level, fine to coarse, its inverse diagonal (omega /
+// diagonal on fluid cells, 0 elsewhere: the zero also marks the cells that are not solved
+// for), its diagonal and its d face-coefficient arrays. A 2D grid is handled as a 3D one with
+// one cell along a leading axis that has no faces. The preconditioner is never
+// differentiated (it is only applied inside `lax.custom_linear_solve`), so only values are
+// computed here.
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <system_error>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// Levels with at least this many cells split their passes between two threads.
+constexpr int64_t kParallelCells = 16384;
+
+// ---------------------------------------------------------------------------------------
+// Two threads for the passes of one call. The calling thread and one worker claim chunks of
+// a pass from one atomic word holding (pass number, chunk count, next chunk), so a worker that
+// is slow to start, or never starts, only means the caller does more chunks itself; the
+// caller returns from a pass once every chunk of it is done.
+class Team {
+ public:
+  Team() = default;
+  Team(const Team&) = delete;
+  Team& operator=(const Team&) = delete;
+  ~Team() {
+    if (worker_.joinable()) {
+      stop_.store(true, std::memory_order_release);
+      worker_.join();
+    }
+  }
+
+  void start() {
+    try {
+      worker_ = std::thread([this] { work(); });
+    } catch (const std::system_error&) {
+      // No thread to be had: the caller does every chunk.
+    }
+  }
+
+  // Calls f(chunk) for chunk in [0, chunks), on both threads when the worker runs.
+  template <typename F>
+  void run(int64_t chunks, const F& f) {
+    if (!worker_.joinable() || chunks < 2) {
+      for (int64_t c = 0; c < chunks; ++c) f(c);
+      return;
+    }
+    const uint64_t pass = ++pass_ & kPassMask;
+    jobs_[pass & 1] = Job{&call<F>, &f};
+    done_.store(0, std::memory_order_relaxed);
+    claim_.store((pass << 48) | (static_cast<uint64_t>(chunks) << 24), std::memory_order_release);
+    int64_t mine = 0;
+    for (;;) {
+      const uint64_t word = claim_.fetch_add(1, std::memory_order_acq_rel);
+      const int64_t chunk = static_cast<int64_t>(word & kFieldMask);
+      if (chunk >= chunks) break;
+      f(chunk);
+      ++mine;
+    }
+    done_.fetch_add(mine, std::memory_order_acq_rel);
+    while (done_.load(std::memory_order_acquire) < chunks) std::this_thread::yield();
+  }
+
+ private:
+  struct Job {
+    void (*fn)(const void*, int64_t);
+    const void* ctx;
+  };
+  template <typename F>
+  static void call(const void* ctx, int64_t chunk) {
+    (*static_cast<const F*>(ctx))(chunk);
+  }
+
+  void work() {
+    uint64_t seen = 0;
+    int idle = 0;
+    while (!stop_.load(std::memory_order_acquire)) {
+      uint64_t word = claim_.load(std::memory_order_acquire);
+      const uint64_t pass = word >> 48;
+      const int64_t chunks = static_cast<int64_t>((word >> 24) & kFieldMask);
+      if (pass == seen || static_cast<int64_t>(word & kFieldMask) >= chunks) {
+        // Nothing to claim: spin briefly, then give the core away.
+        if (++idle > 64) std::this_thread::yield();
+        continue;
+      }
+      idle = 0;
+      word = claim_.fetch_add(1, std::memory_order_acq_rel);
+      const int64_t chunk = static_cast<int64_t>(word & kFieldMask);
+      if (chunk < static_cast<int64_t>((word >> 24) & kFieldMask)) {
+        // The pass cannot end before this chunk is done, so its job is still published.
+        const Job job = jobs_[(word >> 48) & 1];
+        job.fn(job.ctx, chunk);
+        done_.fetch_add(1, std::memory_order_acq_rel);
+      } else {
+        seen = word >> 48;
+      }
+    }
+  }
+
+  static constexpr uint64_t kFieldMask = (uint64_t{1} << 24) - 1;
+  static constexpr uint64_t kPassMask = (uint64_t{1} << 16) - 1;
+  std::atomic<uint64_t> claim_{0};
+  std::atomic<int64_t> done_{0};
+  std::atomic<bool> stop_{false};
+  uint64_t pass_ = 0;
+  Job jobs_[2] = {};
+  std::thread worker_;
+};
+
+// ---------------------------------------------------------------------------------------
+// One level of the hierarchy. Cell arrays are row-major [n0, n1, n2]; the iterates z live in
+// a copy with a zero halo of one cell on each side of the axes that have faces (the domain
+// outside the grid is p = 0, and non-fluid cells stay 0), so the stencil needs no branches.
+template <typename T>
+struct Level {
+  int64_t n[3];
+  bool axis0;  // false for a 2D grid (one cell along axis 0, no faces there)
+  const T* inverse;
+  const T* diagonal;
+  const T* face[3];  // face[a]: [n + e_a], nullptr where the axis has no faces
+  T* z;              // padded iterate
+  T* z_next;         // padded, the other half of the Jacobi ping-pong
+  T* r;              // right-hand side [n0 n1 n2] (level 0: the input)
+  T* residual;       // [n0 n1 n2]
+
+  int64_t cells() const { return n[0] * n[1] * n[2]; }
+  int64_t rows() const { return n[0] * n[1]; }
+  int64_t pad0() const { return axis0 ? 1 : 0; }
+  int64_t padded_cells() const { return (n[0] + 2 * pad0()) * (n[1] + 2) * (n[2] + 2); }
+  int64_t padded_row(int64_t i, int64_t j) const {
+    return ((i + pad0()) * (n[1] + 2) + (j + 1)) * (n[2] + 2) + 1;
+  }
+};
+
+// Splits a level's rows into chunks for the team (one chunk for small levels).
+template <typename T, typename F>
+void for_rows(Team& team, const Level<T>& level, const F& row) {
+  const int64_t rows = level.rows();
+  const int64_t chunks = level.cells() >= kParallelCells ? std::min<int64_t>(rows, 16) : 1;
+  team.run(chunks, [&](int64_t chunk) {
+    const int64_t begin = rows * chunk / chunks;
+    const int64_t end = rows * (chunk + 1) / chunks;
+    for (int64_t q = begin; q < end; ++q) row(q / level.n[1], q % level.n[1]);
+  });
+}
+
+// (A z) along row (i, j) into out[0 .. n2): diagonal * z - sum over faces of c_f z_nb.
+template <typename T>
+inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* out) {
+  const int64_t n1 = L.n[1], n2 = L.n[2];
+  const int64_t cell = (i * n1 + j) * n2;
+  const T* zc = z + L.padded_row(i, j);
+  const T* d = L.diagonal + cell;
+  const T* c2 = L.face[2] + (i * n1 + j) * (n2 + 1);
+  const T* c1 = L.face[1] + (i * (n1 + 1) + j) * n2;
+  const T* zj_lo = zc - (n2 + 2);
+  const T* zj_hi = zc + (n2 + 2);
+  for (int64_t k = 0; k < n2; ++k) {
+    out[k] = d[k] * zc[k] - c2[k] * zc[k - 1] - c2[k + 1] * zc[k + 1] - c1[k] * zj_lo[k] -
+             c1[k + n2] * zj_hi[k];
+  }
+  if (L.axis0) {
+    const int64_t plane = (n1 + 2) * (n2 + 2);
+    const T* c0 = L.face[0] + cell;
+    const T* zi_lo = zc - plane;
+    const T* zi_hi = zc + plane;
+    for (int64_t k = 0; k < n2; ++k) {
+      out[k] -= c0[k] * zi_lo[k] + c0[k + n1 * n2] * zi_hi[k];
+    }
+  }
+}
+
+// The largest row of any level, for the per-row scratch of A z.
+constexpr int64_t kMaxRow = 4096;
+
+// z_next = z + inverse * (r - A z) on every cell; then z and z_next swap.
+template <typename T>
+void jacobi_sweep(Team& team, Level<T>& L) {
+  for_rows(team, L, [&](int64_t i, int64_t j) {
+    T az[kMaxRow];
+    apply_row(L, L.z, i, j, az);
+    const int64_t cell = (i * L.n[1] + j) * L.n[2];
+    const T* __restrict__ zc = L.z + L.padded_row(i, j);
+    T* __restrict__ out = L.z_next + L.padded_row(i, j);
+    const T* __restrict__ inv = L.inverse + cell;
+    const T* __restrict__ r = L.r + cell;
+    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = zc[k] + inv[k] * (r[k] - az[k]);
+  });
+  std::swap(L.z, L.z_next);
+}
+
+// The first sweep from z = 0 needs no operator: z = inverse * r.
+template <typename T>
+void jacobi_from_zero(Team& team, Level<T>& L) {
+  for_rows(team, L, [&](int64_t i, int64_t j) {
+    const int64_t cell = (i * L.n[1] + j) * L.n[2];
+    T* out = L.z + L.padded_row(i, j);
+    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = L.inverse[cell + k] * L.r[cell + k];
+  });
+}
+
+template <typename T>
+void residual(Team& team, Level<T>& L) {
+  for_rows(team, L, [&](int64_t i, int64_t j) {
+    T az[kMaxRow];
+    apply_row(L, L.z, i, j, az);
+    const int64_t cell = (i * L.n[1] + j) * L.n[2];
+    for (int64_t k = 0; k < L.n[2]; ++k) {
+      L.residual[cell + k] = L.inverse[cell + k] > T(0) ? L.r[cell + k] - az[k] : T(0);
+    }
+  });
+}
+
+// The weights of restriction along one axis: which fine cells feed coarse cell I, and how
+// much. P^T of `prolong_axis`: fine 2I and 2I+1 give 3/4, fine 2I-1 and 2I+2 give 1/4, and
+// the clamped end cells give their outer 1/4 to themselves.
+template <typename T>
+struct Taps {
+  int count = 0;
+  int64_t fine[4];
+  T weight[4];
+  void add(int64_t i, T w, int64_t n_fine) {
+    if (i < 0 || i >= n_fine) return;
+    for (int t = 0; t < count; ++t) {
+      if (fine[t] == i) {
+        weight[t] += w;
+        return;
+      }
+    }
+    fine[count] = i;
+    weight[count++] = w;
+  }
+};
+
+template <typename T>
+std::vector<Taps<T>> restriction_taps(int64_t n_coarse, int64_t n_fine) {
+  std::vector<Taps<T>> taps(n_coarse);
+  for (int64_t i = 0; i < n_fine; ++i) {  // scatter each fine cell's prolongation weights
+    const int64_t I = i / 2;
+    const int64_t J = (i % 2 == 0) ? std::max<int64_t>(I - 1, 0)
+                                   : std::min<int64_t>(I + 1, n_coarse - 1);
+    taps[I].add(i, T(0.75), n_fine);
+    taps[J].add(i, T(0.25), n_fine);
+  }
+  return taps;
+}
+
+// coarse.r = 2^(2-d) P^T fine.residual on the coarse level's solved cells, 0 elsewhere. Per
+// coarse row, the fine rows that feed it are summed with their axis-0 and axis-1 weights
+// (contiguous, vectorised), and the sum is then restricted along the row.
+template <typename T>
+void restrict_residual(Team& team, const Level<T>& fine, Level<T>& coarse, T scale) {
+  std::vector<Taps<T>> taps[2];  // axes 0 and 1; along the row the pattern is fixed
+  for (int a = 0; a < 2; ++a) taps[a] = restriction_taps<T>(coarse.n[a], fine.n[a]);
+  const int64_t f1 = fine.n[1], f2 = fine.n[2];
+  for_rows(team, coarse, [&](int64_t I, int64_t J) {
+    // rows[1 + k] is fine cell k; rows[0] and everything past the row's end stay zero.
+    T rows[kMaxRow + 4];
+    for (int64_t k = 0; k < f2 + 3; ++k) rows[k] = T(0);
+    const Taps<T>& a = taps[0][I];
+    const Taps<T>& b = taps[1][J];
+    for (int ta = 0; ta < a.count; ++ta) {
+      for (int tb = 0; tb < b.count; ++tb) {
+        const T w = a.weight[ta] * b.weight[tb];
+        const T* __restrict__ row = fine.residual + (a.fine[ta] * f1 + b.fine[tb]) * f2;
+        for (int64_t k = 0; k < f2; ++k) rows[1 + k] += w * row[k];
+      }
+    }
+    // Along the row: coarse K takes 1/4, 3/4, 3/4, 1/4 of fine 2K-1 .. 2K+2 (zero outside
+    // the fine row), and the clamped end cells give their outer 1/4 to themselves.
+    const int64_t c2 = coarse.n[2];
+    const int64_t cell = (I * coarse.n[1] + J) * c2;
+    const T* __restrict__ inv = coarse.inverse + cell;
+    T* __restrict__ out = coarse.r + cell;
+    for (int64_t K = 0; K < c2; ++K) {
+      const T sum = T(0.25) * rows[2 * K] + T(0.75) * (rows[2 * K + 1] + rows[2 * K + 2]) +
+                    T(0.25) * rows[2 * K + 3];
+      out[K] = inv[K] > T(0) ? scale * sum : T(0);
+    }
+    if (inv[0] > T(0)) out[0] += scale * T(0.25) * rows[1];
+    if (2 * c2 - 1 < f2 && inv[c2 - 1] > T(0)) out[c2 - 1] += scale * T(0.25) * rows[2 * c2];
+  });
+}
+
+// The two coarse cells that fine cell i interpolates from, with weights 3/4 and 1/4 (the
+// second clamped to the grid, as in `prolong_axis`).
+inline void prolongation_pair(int64_t i, int64_t n_coarse, int64_t* index) {
+  const int64_t I = i / 2;
+  index[0] = I;
+  index[1] = (i % 2 == 0) ? std::max<int64_t>(I - 1, 0) : std::min<int64_t>(I + 1, n_coarse - 1);
+}
+
+// fine.z += P coarse.z on the fine level's solved cells. Per fine row, the four coarse rows
+// it interpolates from are blended first (vectorised), then interpolated along the row.
+template <typename T>
+void prolong_correction(Team& team, Level<T>& fine, const Level<T>& coarse) {
+  const T w[2] = {T(0.75), T(0.25)};
+  const int64_t n2 = fine.n[2], c2 = coarse.n[2];
+  for_rows(team, fine, [&](int64_t i, int64_t j) {
+    int64_t ia[2], ja[2];
+    prolongation_pair(i, coarse.n[0], ia);
+    prolongation_pair(j, coarse.n[1], ja);
+    // blend[1 + K] is coarse cell K, with copies of the end cells at 0 and c2 + 1: the clamp.
+    T blend[kMaxRow + 2];
+    for (int64_t K = 0; K < c2; ++K) blend[1 + K] = T(0);
+    for (int a = 0; a < 2; ++a) {
+      for (int b = 0; b < 2; ++b) {
+        const T* __restrict__ row = coarse.z + coarse.padded_row(ia[a], ja[b]);
+        const T ww = w[a] * w[b];
+        for (int64_t K = 0; K < c2; ++K) blend[1 + K] += ww * row[K];
+      }
+    }
+    blend[0] = blend[1];
+    blend[c2 + 1] = blend[c2];
+    const int64_t cell = (i * fine.n[1] + j) * n2;
+    const T* __restrict__ inv = fine.inverse + cell;
+    T* __restrict__ out = fine.z + fine.padded_row(i, j);
+    const int64_t pairs = n2 / 2;
+    for (int64_t K = 0; K < pairs; ++K) {  // fine 2K and 2K + 1 from coarse K and K -+ 1
+      const T even = w[0] * blend[1 + K] + w[1] * blend[K];
+      const T odd = w[0] * blend[1 + K] + w[1] * blend[2 + K];
+      out[2 * K] += inv[2 * K] > T(0) ? even : T(0);
+      out[2 * K + 1] += inv[2 * K + 1] > T(0) ? odd : T(0);
+    }
+    if (n2 % 2 == 1 && inv[n2 - 1] > T(0)) {  // an odd row ends on an even cell
+      out[n2 - 1] += w[0] * blend[1 + pairs] + w[1] * blend[pairs];
+    }
+  });
+}
+
+template <typename T>
+void v_cycle(Team& team, std::vector<Level<T>>& levels, size_t l, int sweeps, int coarse_sweeps,
+             T scale) {
+  Level<T>& L = levels[l];
+  if (l + 1 == levels.size()) {
+    jacobi_from_zero(team, L);
+    for (int s = 1; s < coarse_sweeps; ++s) jacobi_sweep(team, L);
+    return;
+  }
+  jacobi_from_zero(team, L);
+  for (int s = 1; s < sweeps; ++s) jacobi_sweep(team, L);
+  residual(team, L);
+  restrict_residual(team, L, levels[l + 1], scale);
+  v_cycle(team, levels, l + 1, sweeps, coarse_sweeps, scale);
+  prolong_correction(team, L, levels[l + 1]);
+  for (int s = 0; s < sweeps; ++s) jacobi_sweep(team, L);
+}
+
+// Scratch kept between calls on the same thread, for the same level shapes: the halos of the
+// padded iterates are zeroed when the layout changes and never written afterwards.
+template <typename T>
+T* scratch(const std::vector<int64_t>& layout, size_t size) {
+  thread_local std::vector<int64_t> key;
+  thread_local std::vector<T> buffer;
+  if (key != layout || buffer.size() != size) {
+    key = layout;
+    buffer.assign(size, T(0));
+  }
+  return buffer.data();
+}
+
+// The hierarchy of one call: levels read from the call's arrays, their iterates and residuals
+// in the scratch, plus `extra_cells` more values of scratch for the caller.
+template <typename T>
+struct Hierarchy {
+  std::vector<Level<T>> levels;
+  T* extra = nullptr;
+};
+
+template <ffi::DataType DT>
+ffi::Error read_hierarchy(const ffi::RemainingArgs& arrays, int64_t dim, int64_t sweeps,
+                          int64_t coarse_sweeps, int64_t fine_cells, size_t extra_cells,
+                          Hierarchy<ffi::NativeType<DT>>* out) {
+  using T = ffi::NativeType<DT>;
+  if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("v-cycle: d must be 2 or 3");
+  const size_t per_level = 2 + dim;
+  if (arrays.size() == 0 || arrays.size() % per_level != 0) {
+    return ffi::Error::InvalidArgument("v-cycle: 2 + d arrays per level");
+  }
+  if (sweeps < 1 || coarse_sweeps < 1) {
+    return ffi::Error::InvalidArgument("v-cycle: sweeps and coarse_sweeps must be >= 1");
+  }
+  const size_t count = arrays.size() / per_level;
+  std::vector<Level<T>>& levels = out->levels;
+  levels.resize(count);
+  size_t workspace = extra_cells;
+  std::vector<int64_t> layout = {dim, static_cast<int64_t>(extra_cells)};
+  for (size_t l = 0; l < count; ++l) {
+    Level<T>& L = levels[l];
+    auto get = [&](size_t k) { return arrays.get<ffi::Buffer<DT>>(l * per_level + k); };
+    auto inverse = get(0);
+    auto diagonal = get(1);
+    if (!inverse.has_value() || !diagonal.has_value()) {
+      return ffi::Error::InvalidArgument("v-cycle: level arrays must match r's precision");
+    }
+    const auto dims = inverse->dimensions();
+    if (static_cast<int64_t>(dims.size()) != dim || diagonal->dimensions().size() != dims.size()) {
+      return ffi::Error::InvalidArgument("v-cycle: level arrays must be d-dimensional");
+    }
+    L.axis0 = dim == 3;
+    L.n[0] = dim == 3 ? dims[0] : 1;
+    L.n[1] = dims[dim - 2];
+    L.n[2] = dims[dim - 1];
+    if (L.n[2] > kMaxRow) return ffi::Error::InvalidArgument("v-cycle: at most 4096 cells per row");
+    if (static_cast<int64_t>(diagonal->element_count()) != L.cells()) {
+      return ffi::Error::InvalidArgument("v-cycle: inverse and diagonal shapes differ");
+    }
+    L.inverse = inverse->typed_data();
+    L.diagonal = diagonal->typed_data();
+    L.face[0] = nullptr;
+    for (int a = 0; a < dim; ++a) {
+      auto face = get(2 + a);
+      const int64_t n = L.n[3 - dim + a];
+      if (!face.has_value() ||
+          static_cast<int64_t>(face->element_count()) != L.cells() / n * (n + 1)) {
+        return ffi::Error::InvalidArgument("v-cycle: face arrays must be [n + e_a]");
+      }
+      L.face[3 - dim + a] = face->typed_data();
+    }
+    workspace += 2 * L.padded_cells() + 2 * L.cells();
+    layout.insert(layout.end(), L.n, L.n + 3);
+  }
+  if (levels[0].cells() != fine_cells) {
+    return ffi::Error::InvalidArgument("v-cycle: r and z must have the finest level's shape");
+  }
+  T* next = scratch<T>(layout, workspace);
+  for (size_t l = 0; l < count; ++l) {
+    Level<T>& L = levels[l];
+    L.z = next;
+    L.z_next = next + L.padded_cells();
+    next += 2 * L.padded_cells();
+    L.r = next;
+    next += L.cells();
+    L.residual = next;
+    next += L.cells();
+  }
+  out->extra = next;
+  return ffi::Error::Success();
+}
+
+// Copies a padded fine-level array into a row-major one.
+template <typename T>
+void unpad(Team& team, const Level<T>& L, const T* padded, T* out) {
+  for_rows(team, L, [&](int64_t i, int64_t j) {
+    const T* __restrict__ from = padded + L.padded_row(i, j);
+    T* __restrict__ to = out + (i * L.n[1] + j) * L.n[2];
+    for (int64_t k = 0; k < L.n[2]; ++k) to[k] = from[k];
+  });
+}
+
+template <ffi::DataType DT>
+ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result<ffi::Buffer<DT>> z,
+                       int64_t dim, int64_t sweeps, int64_t coarse_sweeps) {
+  using T = ffi::NativeType<DT>;
+  Hierarchy<T> h;
+  if (z->element_count() != r.element_count()) {
+    return ffi::Error::InvalidArgument("v-cycle: r and z must have the finest level's shape");
+  }
+  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps,
+                                        static_cast<int64_t>(r.element_count()), 0, &h);
+  if (error.failure()) return error;
+  std::vector<Level<T>>& levels = h.levels;
+  levels[0].r = const_cast<T*>(r.typed_data());  // read only: level 0's r is the input
+  Team team;
+  if (levels[0].cells() >= kParallelCells) team.start();
+  const T scale = dim == 2 ? T(1) : T(0.5);  // 2^(2-d)
+  v_cycle(team, levels, 0, static_cast<int>(sweeps), static_cast<int>(coarse_sweeps), scale);
+  unpad(team, levels[0], levels[0].z, z->typed_data());
+  return ffi::Error::Success();
+}
+
+// Sums f(i, j) over a level's rows, chunk by chunk in a fixed order, so the result does not
+// depend on which thread took which chunk.
+template <typename T, typename F>
+double sum_rows(Team& team, const Level<T>& level, const F& row) {
+  const int64_t rows = level.rows();
+  const int64_t chunks = level.cells() >= kParallelCells ? std::min<int64_t>(rows, 16) : 1;
+  double partial[16] = {};
+  team.run(chunks, [&](int64_t chunk) {
+    double sum = 0.0;
+    for (int64_t q = rows * chunk / chunks; q < rows * (chunk + 1) / chunks; ++q) {
+      sum += row(q / level.n[1], q % level.n[1]);
+    }
+    partial[chunk] = sum;
+  });
+  double total = 0.0;
+  for (int64_t c = 0; c < chunks; ++c) total += partial[c];
+  return total;
+}
+
+// Conjugate gradients on A x = b preconditioned by the V-cycle, from x = 0: the iteration of
+// jaxflip/projection.py's `conjugate_gradient` (the same stopping rule, ||r|| <= tol ||b|| or
+// max_iter iterations), with its vector updates and dot products fused into three passes per
+// iteration and the dot products summed in double precision. A is the finest level's
+// operator on its solved cells and the identity elsewhere.
+template <ffi::DataType DT>
+ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
+                      ffi::Result<ffi::Buffer<DT>> x_out,
+                      ffi::Result<ffi::Buffer<ffi::S32>> iterations_out,
+                      ffi::Result<ffi::Buffer<DT>> residual_out, int64_t dim, int64_t sweeps,
+                      int64_t coarse_sweeps, double tol, int64_t max_iter) {
+  using T = ffi::NativeType<DT>;
+  const int64_t cells = static_cast<int64_t>(b.element_count());
+  if (static_cast<int64_t>(x_out->element_count()) != cells) {
+    return ffi::Error::InvalidArgument("mgpcg: b and x must have the finest level's shape");
+  }
+  // Scratch beyond the hierarchy: the search direction d (padded like the iterates), A d, r.
+  const auto dims = b.dimensions();
+  if (static_cast<int64_t>(dims.size()) != dim) {
+    return ffi::Error::InvalidArgument("mgpcg: b must be d-dimensional");
+  }
+  const int64_t padded = (dim == 3 ? dims[0] + 2 : 1) * (dims[dim - 2] + 2) * (dims[dim - 1] + 2);
+  Hierarchy<T> h;
+  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps, cells,
+                                        static_cast<size_t>(padded + 2 * cells), &h);
+  if (error.failure()) return error;
+  std::vector<Level<T>>& levels = h.levels;
+  Level<T>& L = levels[0];
+  if (L.padded_cells() != padded) return ffi::Error::Internal("mgpcg: padded size");
+  T* d = h.extra;  // padded; its halo is zero like the iterates'
+  T* ad = d + padded;
+  T* r = ad + cells;
+  T* x = x_out->typed_data();
+  const T* rhs = b.typed_data();
+  L.r = r;
+  Team team;
+  if (cells >= kParallelCells) team.start();
+  const T scale = dim == 2 ? T(1) : T(0.5);
+  const int sw = static_cast<int>(sweeps), csw = static_cast<int>(coarse_sweeps);
+  const int64_t n1 = L.n[1], n2 = L.n[2];
+
+  const double b_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
+    const int64_t cell = (i * n1 + j) * n2;
+    double sum = 0.0;
+    for (int64_t k = 0; k < n2; ++k) {
+      x[cell + k] = T(0);
+      r[cell + k] = rhs[cell + k];
+      sum += static_cast<double>(rhs[cell + k]) * rhs[cell + k];
+    }
+    return sum;
+  });
+  const double threshold = tol * tol * b_norm2;
+  // z = M^-1 r lands in the fine level's padded iterate; d = z, rz = r . z.
+  auto precondition = [&]() {
+    v_cycle(team, levels, 0, sw, csw, scale);
+    return sum_rows(team, L, [&](int64_t i, int64_t j) {
+      const int64_t cell = (i * n1 + j) * n2;
+      const T* __restrict__ z = L.z + L.padded_row(i, j);
+      double sum = 0.0;
+      for (int64_t k = 0; k < n2; ++k) sum += static_cast<double>(r[cell + k]) * z[k];
+      return sum;
+    });
+  };
+  double rz = 0.0, r_norm2 = b_norm2;
+  int64_t k = 0;
+  if (k < max_iter && r_norm2 > threshold) {
+    rz = precondition();
+    for_rows(team, L, [&](int64_t i, int64_t j) {
+      const T* __restrict__ z = L.z + L.padded_row(i, j);
+      T* __restrict__ dd = d + L.padded_row(i, j);
+      for (int64_t q = 0; q < n2; ++q) dd[q] = z[q];
+    });
+  }
+  while (k < max_iter && r_norm2 > threshold) {
+    // A d on the solved cells (0 elsewhere, where d is 0: A is the identity there), d . A d.
+    const double d_ad = sum_rows(team, L, [&](int64_t i, int64_t j) {
+      const int64_t cell = (i * n1 + j) * n2;
+      T* __restrict__ row = ad + cell;
+      apply_row(L, d, i, j, row);
+      const T* __restrict__ dd = d + L.padded_row(i, j);
+      double sum = 0.0;
+      for (int64_t q = 0; q < n2; ++q) {
+        row[q] = L.inverse[cell + q] > T(0) ? row[q] : T(0);
+        sum += static_cast<double>(dd[q]) * row[q];
+      }
+      return sum;
+    });
+    const T alpha = d_ad > 0 ? static_cast<T>(rz / d_ad) : T(0);
+    r_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
+      const int64_t cell = (i * n1 + j) * n2;
+      const T* __restrict__ dd = d + L.padded_row(i, j);
+      double sum = 0.0;
+      for (int64_t q = 0; q < n2; ++q) {
+        x[cell + q] += alpha * dd[q];
+        r[cell + q] -= alpha * ad[cell + q];
+        sum += static_cast<double>(r[cell + q]) * r[cell + q];
+      }
+      return sum;
+    });
+    ++k;
+    if (k >= max_iter || r_norm2 <= threshold) break;  // x is final: skip the next direction
+    const double rz_new = precondition();
+    const T beta = rz > 0 ? static_cast<T>(rz_new / rz) : T(0);
+    rz = rz_new;
+    for_rows(team, L, [&](int64_t i, int64_t j) {
+      const T* __restrict__ z = L.z + L.padded_row(i, j);
+      T* __restrict__ dd = d + L.padded_row(i, j);
+      for (int64_t q = 0; q < n2; ++q) dd[q] = z[q] + beta * dd[q];
+    });
+  }
+  iterations_out->typed_data()[0] = static_cast<int32_t>(k);
+  residual_out->typed_data()[0] =
+      b_norm2 > 0 ? static_cast<T>(std::sqrt(r_norm2 / b_norm2)) : T(0);
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXFLIP_VCYCLE_HANDLER(name, DT)                                              \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, vcycle_call<DT>,                                \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>()                           \
+                                    .Attr<int64_t>("dim")                             \
+                                    .Attr<int64_t>("sweeps")                          \
+                                    .Attr<int64_t>("coarse_sweeps"));
+
+JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF32, ffi::F32)
+JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF64, ffi::F64)
+
+#define JAXFLIP_MGPCG_HANDLER(name, DT)                                               \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, mgpcg_call<DT>,                                 \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>()                           \
+                                    .Ret<ffi::Buffer<ffi::S32>>()                     \
+                                    .Ret<ffi::Buffer<DT>>()                           \
+                                    .Attr<int64_t>("dim")                             \
+                                    .Attr<int64_t>("sweeps")                          \
+                                    .Attr<int64_t>("coarse_sweeps")                   \
+                                    .Attr<double>("tol")                              \
+                                    .Attr<int64_t>("max_iter"));
+
+JAXFLIP_MGPCG_HANDLER(JaxflipMGPCGF32, ffi::F32)
+JAXFLIP_MGPCG_HANDLER(JaxflipMGPCGF64, ffi::F64)
