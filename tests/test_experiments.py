@@ -83,3 +83,22 @@ def test_the_transfer_kernel_comparison_writes_both_tables(tmp_path):
     text = out.read_text()
     assert "| 2D 16x16 | P2G splat (2 ch.) |" in text
     assert "## The whole step" in text and "| 2D 16x16 | " in text.split("## The whole step")[1]
+
+
+def test_the_multigrid_kernel_comparison_reports_same_iterations(tmp_path):
+    import multigrid_kernel
+
+    from jaxflip import native
+
+    if not native.available():
+        pytest.skip(f"native kernel unavailable: {native.unavailable_reason()}")
+    out = tmp_path / "multigrid.md"
+    assert multigrid_kernel.main(["--sizes", "2:16", "--rounds", "2", "--out", str(out)]) == 0
+    rows = {line.split(" | ")[1]: line for line in out.read_text().splitlines() if "2D 16" in line}
+    assert set(rows) == {"one V-cycle", "pressure projection", "whole step"}
+    # The same operator, so the same CG iterations with either kernel.
+    iterations = rows["pressure projection"].split("CG iterations ")[1].split(" |")[0]
+    xla, compiled = iterations.split(" / ")
+    assert xla == compiled
+    difference = float(rows["one V-cycle"].split("max rel. difference ")[1].split(" |")[0])
+    assert difference < 1e-5
