@@ -242,11 +242,10 @@ def dense_bottom(
 
 
 def kernel_levels(levels: list[PressureSystem]) -> list[tuple]:
-    """The hierarchy as the compiled V-cycle takes it: per level (omega / diagonal on the
-    solved cells and 0 elsewhere, the diagonal, the d face coefficients)."""
-    return [
-        (jnp.where(s.fluid, OMEGA / s.diagonal, 0.0), s.diagonal, *s.coefficient) for s in levels
-    ]
+    """The hierarchy as the compiled V-cycle takes it: per level (the diagonal on the solved
+    cells and 0 elsewhere, the d face coefficients). The kernel divides by the diagonal
+    itself where it smooths: one array fewer to read in every sweep."""
+    return [(jnp.where(s.fluid, s.diagonal, 0.0), *s.coefficient) for s in levels]
 
 
 def make_preconditioner(
@@ -279,7 +278,7 @@ def make_preconditioner(
     def precondition(r):
         # The tabulated bottom feeds only the XLA branch: where the kernel runs, it is dead
         # code that XLA removes.
-        return native.v_cycle(r, arrays, sweeps, COARSE_SWEEPS, default=xla_cycle)
+        return native.v_cycle(r, arrays, sweeps, COARSE_SWEEPS, OMEGA, default=xla_cycle)
 
     return precondition
 
@@ -308,7 +307,14 @@ def native_solve(system: PressureSystem, config):
             return x, info.iterations, info.residual
 
         x, iterations, residual = native.mgpcg(
-            rhs, arrays, config.mg_sweeps, COARSE_SWEEPS, config.cg_tol, config.cg_max_iter, xla
+            rhs,
+            arrays,
+            config.mg_sweeps,
+            COARSE_SWEEPS,
+            OMEGA,
+            config.cg_tol,
+            config.cg_max_iter,
+            xla,
         )
         return x, SolveInfo(iterations=iterations, residual=residual)
 

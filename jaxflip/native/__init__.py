@@ -279,15 +279,16 @@ def _native_jvp(kind, config, lattice_shape, offset, primals, tangents):
     return value, tangent
 
 
-def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, default):
+def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, omega: float, default):
     """One multigrid V-cycle z = M^-1 r by the compiled kernel (`vcycle_kernel.cc`).
 
     Args:
       r: [*shape] residual, float32 or float64.
-      levels: per level, fine to coarse, the tuple (inverse, diagonal, c_0, ..., c_{d-1}):
-        omega / diagonal on the solved cells and 0 elsewhere [*shape_l], the operator's
-        diagonal [*shape_l] and its d face-coefficient arrays [*shape_l + e_a].
+      levels: per level, fine to coarse, the tuple (diagonal, c_0, ..., c_{d-1}): the
+        operator's diagonal on the solved cells and 0 elsewhere [*shape_l] (the zero marks
+        the cells not solved for) and its d face-coefficient arrays [*shape_l + e_a].
       sweeps, coarse_sweeps: Jacobi sweeps per side of each level, and on the coarsest.
+      omega: the Jacobi damping, in (0, 1].
       default: r -> z, the XLA cycle, lowered on platforms other than the CPU and where the
         kernel is unusable (with one warning when it could not be built).
 
@@ -312,12 +313,15 @@ def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, default):
             dim=np.int64(r.ndim),
             sweeps=np.int64(sweeps),
             coarse_sweeps=np.int64(coarse_sweeps),
+            omega=float(omega),
         )
 
     return jax.lax.platform_dependent(r, *arrays, cpu=kernel, default=lambda r, *arrays: default(r))
 
 
-def mgpcg(b, levels, sweeps: int, coarse_sweeps: int, tol: float, max_iter: int, default):
+def mgpcg(
+    b, levels, sweeps: int, coarse_sweeps: int, omega: float, tol: float, max_iter: int, default
+):
     """Conjugate gradients preconditioned by the V-cycle, all in the compiled kernel.
 
     The iteration of `projection.conjugate_gradient` with the `v_cycle` preconditioner, from
@@ -326,7 +330,7 @@ def mgpcg(b, levels, sweeps: int, coarse_sweeps: int, tol: float, max_iter: int,
 
     Args:
       b: [*shape] right-hand side (0 off the solved cells), float32 or float64.
-      levels, sweeps, coarse_sweeps: as in `v_cycle`.
+      levels, sweeps, coarse_sweeps, omega: as in `v_cycle`.
       default: b -> (x, iterations, residual), the XLA solve, lowered on platforms other than
         the CPU and where the kernel is unusable.
 
@@ -355,6 +359,7 @@ def mgpcg(b, levels, sweeps: int, coarse_sweeps: int, tol: float, max_iter: int,
             dim=np.int64(b.ndim),
             sweeps=np.int64(sweeps),
             coarse_sweeps=np.int64(coarse_sweeps),
+            omega=float(omega),
             tol=float(tol),
             max_iter=np.int64(max_iter),
         )

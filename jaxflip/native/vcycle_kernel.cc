@@ -5,9 +5,10 @@
 // same cycle as ~40 small loops per level, each a pass over memory, and at 3D 64^3 the
 // solve was more than half of the step (experiments/results/performance.md, section 12).
 //
-// Arguments: r [*shape], then per level, fine to coarse, its inverse diagonal (omega /
-// diagonal on fluid cells, 0 elsewhere: the zero also marks the cells that are not solved
-// for), its diagonal and its d face-coefficient arrays. A 2D grid is handled as a 3D one with
+// Arguments: r [*shape], then per level, fine to coarse, its diagonal (0 off the cells that
+// are solved for: the zero marks them) and its d face-coefficient arrays; the attribute omega
+// is the Jacobi damping. The smoother computes omega / diagonal where it needs it rather than
+// reading it from a second array: one stream fewer in every sweep. A 2D grid is handled as a 3D one with
 // one cell along a leading axis that has no faces. The preconditioner is never
 // differentiated (it is only applied inside `lax.custom_linear_solve`), so only values are
 // computed here.
@@ -130,8 +131,8 @@ template <typename T>
 struct Level {
   int64_t n[3];
   bool axis0;  // false for a 2D grid (one cell along axis 0, no faces there)
-  const T* inverse;
-  const T* diagonal;
+  T omega;            // Jacobi damping
+  const T* diagonal;  // 0 off the solved cells
   const T* face[3];  // face[a]: [n + e_a], nullptr where the axis has no faces
   T* z;              // padded iterate
   T* z_next;         // padded, the other half of the Jacobi ping-pong
@@ -146,6 +147,14 @@ struct Level {
     return ((i + pad0()) * (n[1] + 2) + (j + 1)) * (n[2] + 2) + 1;
   }
 };
+
+// omega / diagonal on a solved cell, 0 elsewhere (written as selects around an unconditional
+// division, so that the loops around it vectorise).
+template <typename T>
+inline T inverse_diagonal(T omega, T d) {
+  const T safe = d > T(0) ? d : T(1);
+  return d > T(0) ? omega / safe : T(0);
+}
 
 // Splits a level's rows into chunks for the team (one chunk for small levels).
 template <typename T, typename F>
@@ -188,7 +197,7 @@ inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* ou
 // The largest row of any level, for the per-row scratch of A z.
 constexpr int64_t kMaxRow = 4096;
 
-// z_next = z + inverse * (r - A z) on every cell; then z and z_next swap.
+// z_next = z + omega / diagonal * (r - A z) on every cell; then z and z_next swap.
 template <typename T>
 void jacobi_sweep(Team& team, Level<T>& L) {
   for_rows(team, L, [&](int64_t i, int64_t j) {
@@ -197,20 +206,25 @@ void jacobi_sweep(Team& team, Level<T>& L) {
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
     const T* __restrict__ zc = L.z + L.padded_row(i, j);
     T* __restrict__ out = L.z_next + L.padded_row(i, j);
-    const T* __restrict__ inv = L.inverse + cell;
+    const T* __restrict__ d = L.diagonal + cell;
     const T* __restrict__ r = L.r + cell;
-    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = zc[k] + inv[k] * (r[k] - az[k]);
+    const T omega = L.omega;
+    for (int64_t k = 0; k < L.n[2]; ++k) {
+      out[k] = zc[k] + inverse_diagonal(omega, d[k]) * (r[k] - az[k]);
+    }
   });
   std::swap(L.z, L.z_next);
 }
 
-// The first sweep from z = 0 needs no operator: z = inverse * r.
+// The first sweep from z = 0 needs no operator: z = omega / diagonal * r.
 template <typename T>
 void jacobi_from_zero(Team& team, Level<T>& L) {
   for_rows(team, L, [&](int64_t i, int64_t j) {
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
-    T* out = L.z + L.padded_row(i, j);
-    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = L.inverse[cell + k] * L.r[cell + k];
+    T* __restrict__ out = L.z + L.padded_row(i, j);
+    const T* __restrict__ d = L.diagonal + cell;
+    const T* __restrict__ r = L.r + cell;
+    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = inverse_diagonal(L.omega, d[k]) * r[k];
   });
 }
 
@@ -221,7 +235,7 @@ void residual(Team& team, Level<T>& L) {
     apply_row(L, L.z, i, j, az);
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
     for (int64_t k = 0; k < L.n[2]; ++k) {
-      L.residual[cell + k] = L.inverse[cell + k] > T(0) ? L.r[cell + k] - az[k] : T(0);
+      L.residual[cell + k] = L.diagonal[cell + k] > T(0) ? L.r[cell + k] - az[k] : T(0);
     }
   });
 }
@@ -285,15 +299,17 @@ void restrict_residual(Team& team, const Level<T>& fine, Level<T>& coarse, T sca
     // the fine row), and the clamped end cells give their outer 1/4 to themselves.
     const int64_t c2 = coarse.n[2];
     const int64_t cell = (I * coarse.n[1] + J) * c2;
-    const T* __restrict__ inv = coarse.inverse + cell;
+    const T* __restrict__ solved = coarse.diagonal + cell;
     T* __restrict__ out = coarse.r + cell;
     for (int64_t K = 0; K < c2; ++K) {
       const T sum = T(0.25) * rows[2 * K] + T(0.75) * (rows[2 * K + 1] + rows[2 * K + 2]) +
                     T(0.25) * rows[2 * K + 3];
-      out[K] = inv[K] > T(0) ? scale * sum : T(0);
+      out[K] = solved[K] > T(0) ? scale * sum : T(0);
     }
-    if (inv[0] > T(0)) out[0] += scale * T(0.25) * rows[1];
-    if (2 * c2 - 1 < f2 && inv[c2 - 1] > T(0)) out[c2 - 1] += scale * T(0.25) * rows[2 * c2];
+    if (solved[0] > T(0)) out[0] += scale * T(0.25) * rows[1];
+    if (2 * c2 - 1 < f2 && solved[c2 - 1] > T(0)) {
+      out[c2 - 1] += scale * T(0.25) * rows[2 * c2];
+    }
   });
 }
 
@@ -328,16 +344,16 @@ void prolong_correction(Team& team, Level<T>& fine, const Level<T>& coarse) {
     blend[0] = blend[1];
     blend[c2 + 1] = blend[c2];
     const int64_t cell = (i * fine.n[1] + j) * n2;
-    const T* __restrict__ inv = fine.inverse + cell;
+    const T* __restrict__ solved = fine.diagonal + cell;
     T* __restrict__ out = fine.z + fine.padded_row(i, j);
     const int64_t pairs = n2 / 2;
     for (int64_t K = 0; K < pairs; ++K) {  // fine 2K and 2K + 1 from coarse K and K -+ 1
       const T even = w[0] * blend[1 + K] + w[1] * blend[K];
       const T odd = w[0] * blend[1 + K] + w[1] * blend[2 + K];
-      out[2 * K] += inv[2 * K] > T(0) ? even : T(0);
-      out[2 * K + 1] += inv[2 * K + 1] > T(0) ? odd : T(0);
+      out[2 * K] += solved[2 * K] > T(0) ? even : T(0);
+      out[2 * K + 1] += solved[2 * K + 1] > T(0) ? odd : T(0);
     }
-    if (n2 % 2 == 1 && inv[n2 - 1] > T(0)) {  // an odd row ends on an even cell
+    if (n2 % 2 == 1 && solved[n2 - 1] > T(0)) {  // an odd row ends on an even cell
       out[n2 - 1] += w[0] * blend[1 + pairs] + w[1] * blend[pairs];
     }
   });
@@ -384,16 +400,19 @@ struct Hierarchy {
 
 template <ffi::DataType DT>
 ffi::Error read_hierarchy(const ffi::RemainingArgs& arrays, int64_t dim, int64_t sweeps,
-                          int64_t coarse_sweeps, int64_t fine_cells, size_t extra_cells,
-                          Hierarchy<ffi::NativeType<DT>>* out) {
+                          int64_t coarse_sweeps, double omega, int64_t fine_cells,
+                          size_t extra_cells, Hierarchy<ffi::NativeType<DT>>* out) {
   using T = ffi::NativeType<DT>;
   if (dim != 2 && dim != 3) return ffi::Error::InvalidArgument("v-cycle: d must be 2 or 3");
-  const size_t per_level = 2 + dim;
+  const size_t per_level = 1 + dim;
   if (arrays.size() == 0 || arrays.size() % per_level != 0) {
-    return ffi::Error::InvalidArgument("v-cycle: 2 + d arrays per level");
+    return ffi::Error::InvalidArgument("v-cycle: 1 + d arrays per level");
   }
   if (sweeps < 1 || coarse_sweeps < 1) {
     return ffi::Error::InvalidArgument("v-cycle: sweeps and coarse_sweeps must be >= 1");
+  }
+  if (!(omega > 0.0 && omega <= 1.0)) {
+    return ffi::Error::InvalidArgument("v-cycle: omega must be in (0, 1]");
   }
   const size_t count = arrays.size() / per_level;
   std::vector<Level<T>>& levels = out->levels;
@@ -403,13 +422,12 @@ ffi::Error read_hierarchy(const ffi::RemainingArgs& arrays, int64_t dim, int64_t
   for (size_t l = 0; l < count; ++l) {
     Level<T>& L = levels[l];
     auto get = [&](size_t k) { return arrays.get<ffi::Buffer<DT>>(l * per_level + k); };
-    auto inverse = get(0);
-    auto diagonal = get(1);
-    if (!inverse.has_value() || !diagonal.has_value()) {
+    auto diagonal = get(0);
+    if (!diagonal.has_value()) {
       return ffi::Error::InvalidArgument("v-cycle: level arrays must match r's precision");
     }
-    const auto dims = inverse->dimensions();
-    if (static_cast<int64_t>(dims.size()) != dim || diagonal->dimensions().size() != dims.size()) {
+    const auto dims = diagonal->dimensions();
+    if (static_cast<int64_t>(dims.size()) != dim) {
       return ffi::Error::InvalidArgument("v-cycle: level arrays must be d-dimensional");
     }
     L.axis0 = dim == 3;
@@ -417,14 +435,11 @@ ffi::Error read_hierarchy(const ffi::RemainingArgs& arrays, int64_t dim, int64_t
     L.n[1] = dims[dim - 2];
     L.n[2] = dims[dim - 1];
     if (L.n[2] > kMaxRow) return ffi::Error::InvalidArgument("v-cycle: at most 4096 cells per row");
-    if (static_cast<int64_t>(diagonal->element_count()) != L.cells()) {
-      return ffi::Error::InvalidArgument("v-cycle: inverse and diagonal shapes differ");
-    }
-    L.inverse = inverse->typed_data();
+    L.omega = static_cast<T>(omega);
     L.diagonal = diagonal->typed_data();
     L.face[0] = nullptr;
     for (int a = 0; a < dim; ++a) {
-      auto face = get(2 + a);
+      auto face = get(1 + a);
       const int64_t n = L.n[3 - dim + a];
       if (!face.has_value() ||
           static_cast<int64_t>(face->element_count()) != L.cells() / n * (n + 1)) {
@@ -465,13 +480,13 @@ void unpad(Team& team, const Level<T>& L, const T* padded, T* out) {
 
 template <ffi::DataType DT>
 ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result<ffi::Buffer<DT>> z,
-                       int64_t dim, int64_t sweeps, int64_t coarse_sweeps) {
+                       int64_t dim, int64_t sweeps, int64_t coarse_sweeps, double omega) {
   using T = ffi::NativeType<DT>;
   Hierarchy<T> h;
   if (z->element_count() != r.element_count()) {
     return ffi::Error::InvalidArgument("v-cycle: r and z must have the finest level's shape");
   }
-  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps,
+  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps, omega,
                                         static_cast<int64_t>(r.element_count()), 0, &h);
   if (error.failure()) return error;
   std::vector<Level<T>>& levels = h.levels;
@@ -513,7 +528,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
                       ffi::Result<ffi::Buffer<DT>> x_out,
                       ffi::Result<ffi::Buffer<ffi::S32>> iterations_out,
                       ffi::Result<ffi::Buffer<DT>> residual_out, int64_t dim, int64_t sweeps,
-                      int64_t coarse_sweeps, double tol, int64_t max_iter) {
+                      int64_t coarse_sweeps, double omega, double tol, int64_t max_iter) {
   using T = ffi::NativeType<DT>;
   const int64_t cells = static_cast<int64_t>(b.element_count());
   if (static_cast<int64_t>(x_out->element_count()) != cells) {
@@ -526,7 +541,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
   }
   const int64_t padded = (dim == 3 ? dims[0] + 2 : 1) * (dims[dim - 2] + 2) * (dims[dim - 1] + 2);
   Hierarchy<T> h;
-  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps, cells,
+  ffi::Error error = read_hierarchy<DT>(arrays, dim, sweeps, coarse_sweeps, omega, cells,
                                         static_cast<size_t>(padded + 2 * cells), &h);
   if (error.failure()) return error;
   std::vector<Level<T>>& levels = h.levels;
@@ -585,7 +600,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
       const T* __restrict__ dd = d + L.padded_row(i, j);
       double sum = 0.0;
       for (int64_t q = 0; q < n2; ++q) {
-        row[q] = L.inverse[cell + q] > T(0) ? row[q] : T(0);
+        row[q] = L.diagonal[cell + q] > T(0) ? row[q] : T(0);
         sum += static_cast<double>(dd[q]) * row[q];
       }
       return sum;
@@ -629,7 +644,8 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
                                     .Ret<ffi::Buffer<DT>>()                           \
                                     .Attr<int64_t>("dim")                             \
                                     .Attr<int64_t>("sweeps")                          \
-                                    .Attr<int64_t>("coarse_sweeps"));
+                                    .Attr<int64_t>("coarse_sweeps")                   \
+                                    .Attr<double>("omega"));
 
 JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF32, ffi::F32)
 JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF64, ffi::F64)
@@ -645,6 +661,7 @@ JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF64, ffi::F64)
                                     .Attr<int64_t>("dim")                             \
                                     .Attr<int64_t>("sweeps")                          \
                                     .Attr<int64_t>("coarse_sweeps")                   \
+                                    .Attr<double>("omega")                            \
                                     .Attr<double>("tol")                              \
                                     .Attr<int64_t>("max_iter"));
 
