@@ -499,6 +499,26 @@ ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result
   return ffi::Error::Success();
 }
 
+// sum_k a[k] b[k] in double precision over 8 interleaved partial sums: one running sum
+// would be a chain of dependent additions (a few cycles each) that the compiler may not
+// reorder, and at 3D 64^3 the CG's dot products took as long as two smoothing sweeps. The
+// order is fixed, so the result is still the same on every run.
+template <typename T>
+inline double dot_row(const T* __restrict__ a, const T* __restrict__ b, int64_t n) {
+  constexpr int kLanes = 8;
+  double lane[kLanes] = {};
+  int64_t k = 0;
+  for (; k + kLanes <= n; k += kLanes) {
+    for (int q = 0; q < kLanes; ++q) {
+      lane[q] += static_cast<double>(a[k + q]) * static_cast<double>(b[k + q]);
+    }
+  }
+  for (; k < n; ++k) lane[k % kLanes] += static_cast<double>(a[k]) * static_cast<double>(b[k]);
+  double sum = 0.0;
+  for (int q = 0; q < kLanes; ++q) sum += lane[q];
+  return sum;
+}
+
 // Sums f(i, j) over a level's rows, chunk by chunk in a fixed order, so the result does not
 // depend on which thread took which chunk.
 template <typename T, typename F>
@@ -561,13 +581,11 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
 
   const double b_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
     const int64_t cell = (i * n1 + j) * n2;
-    double sum = 0.0;
     for (int64_t k = 0; k < n2; ++k) {
       x[cell + k] = T(0);
       r[cell + k] = rhs[cell + k];
-      sum += static_cast<double>(rhs[cell + k]) * rhs[cell + k];
     }
-    return sum;
+    return dot_row(rhs + cell, rhs + cell, n2);
   });
   const double threshold = tol * tol * b_norm2;
   // z = M^-1 r lands in the fine level's padded iterate; d = z, rz = r . z.
@@ -575,10 +593,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
     v_cycle(team, levels, 0, sw, csw, scale);
     return sum_rows(team, L, [&](int64_t i, int64_t j) {
       const int64_t cell = (i * n1 + j) * n2;
-      const T* __restrict__ z = L.z + L.padded_row(i, j);
-      double sum = 0.0;
-      for (int64_t k = 0; k < n2; ++k) sum += static_cast<double>(r[cell + k]) * z[k];
-      return sum;
+      return dot_row(r + cell, L.z + L.padded_row(i, j), n2);
     });
   };
   double rz = 0.0, r_norm2 = b_norm2;
@@ -597,25 +612,21 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
       const int64_t cell = (i * n1 + j) * n2;
       T* __restrict__ row = ad + cell;
       apply_row(L, d, i, j, row);
-      const T* __restrict__ dd = d + L.padded_row(i, j);
-      double sum = 0.0;
-      for (int64_t q = 0; q < n2; ++q) {
-        row[q] = L.diagonal[cell + q] > T(0) ? row[q] : T(0);
-        sum += static_cast<double>(dd[q]) * row[q];
-      }
-      return sum;
+      for (int64_t q = 0; q < n2; ++q) row[q] = L.diagonal[cell + q] > T(0) ? row[q] : T(0);
+      return dot_row(d + L.padded_row(i, j), row, n2);
     });
     const T alpha = d_ad > 0 ? static_cast<T>(rz / d_ad) : T(0);
     r_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
       const int64_t cell = (i * n1 + j) * n2;
       const T* __restrict__ dd = d + L.padded_row(i, j);
-      double sum = 0.0;
+      T* __restrict__ xx = x + cell;
+      T* __restrict__ rr = r + cell;
+      const T* __restrict__ aa = ad + cell;
       for (int64_t q = 0; q < n2; ++q) {
-        x[cell + q] += alpha * dd[q];
-        r[cell + q] -= alpha * ad[cell + q];
-        sum += static_cast<double>(r[cell + q]) * r[cell + q];
+        xx[q] += alpha * dd[q];
+        rr[q] -= alpha * aa[q];
       }
-      return sum;
+      return dot_row(rr, rr, n2);  // the row is still in cache
     });
     ++k;
     if (k >= max_iter || r_norm2 <= threshold) break;  // x is final: skip the next direction
