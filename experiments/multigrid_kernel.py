@@ -16,16 +16,14 @@ operations) of `--rounds` calls. Writes experiments/results/multigrid_kernel.md.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import statistics
 import sys
 import time
 
-from report import write_report
+from report import kernel_comparison_args, write_report
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 KERNELS = ("xla", "native")
 
 
@@ -159,17 +157,8 @@ def markdown(rows, args) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", default=["2:64", "2:128", "2:256", "3:32", "3:64"])
-    parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "multigrid_kernel.md"))
-    args = parser.parse_args(argv)
-    from jaxflip import native
-
-    if not native.available():
-        print(
-            f"the compiled kernels are unavailable: {native.unavailable_reason()}", file=sys.stderr
-        )
+    args = kernel_comparison_args(__doc__.splitlines()[0], "multigrid_kernel.md", argv)
+    if args is None:
         return 1
     rows = []
     for size in args.sizes:

@@ -1,8 +1,14 @@
-"""The one way the experiment scripts publish a report: write it, then print it."""
+"""The one way the experiment scripts publish a report: write it, then print it. Also the
+command line shared by the kernel comparisons (`transfer_kernels.py`, `multigrid_kernel.py`)."""
 
 from __future__ import annotations
 
+import argparse
 import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
 
 
 def write_report(text: str, path: str) -> None:
@@ -11,3 +17,21 @@ def write_report(text: str, path: str) -> None:
     with open(path, "w") as f:
         f.write(text)
     print(text)
+
+
+def kernel_comparison_args(description: str, report_name: str, argv=None):
+    """Parse `--sizes`, `--rounds` and `--out` of an XLA-against-compiled-kernel comparison;
+    None (with the reason on stderr) where the compiled kernels are unavailable."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--sizes", nargs="+", default=list(DEFAULT_SIZES))
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--out", default=os.path.join(HERE, "results", report_name))
+    args = parser.parse_args(argv)
+    from jaxflip import native
+
+    if not native.available():
+        print(
+            f"the compiled kernels are unavailable: {native.unavailable_reason()}", file=sys.stderr
+        )
+        return None
+    return args

@@ -17,7 +17,6 @@ Writes experiments/results/transfer_kernels.md.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import platform
@@ -25,9 +24,8 @@ import statistics
 import sys
 import time
 
-from report import write_report
+from report import kernel_comparison_args, write_report
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 KERNELS = ("xla", "native")
 
 
@@ -154,17 +152,8 @@ def markdown(op_rows, step_rows, args) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", default=["2:64", "2:128", "2:256", "3:32", "3:64"])
-    parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "transfer_kernels.md"))
-    args = parser.parse_args(argv)
-    from jaxflip import native
-
-    if not native.available():
-        print(
-            f"the compiled kernels are unavailable: {native.unavailable_reason()}", file=sys.stderr
-        )
+    args = kernel_comparison_args(__doc__.splitlines()[0], "transfer_kernels.md", argv)
+    if args is None:
         return 1
     op_rows, step_rows = [], []
     for size in args.sizes:

@@ -24,6 +24,29 @@ def kinetic_energy(state) -> float:
 
 
 @pytest.fixture(scope="session")
+def assert_same_dam_break():
+    """assert_same_dam_break(dim, field, values, **scene_options): 10 steps of a small dam
+    break with each value of the `Config` field end in the same particles (positions to
+    1e-10 m, velocities to 1e-8 m/s: float64, two implementations of one operator)."""
+    import jaxflip
+
+    def check(dim, field, values, **options):
+        scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 10, **options)
+        states = []
+        for value in values:
+            step = jaxflip.make_step(scene.config.replace(**{field: value}))
+            state = scene.state
+            for _ in range(10):
+                state = step(state, scene.params)
+            states.append(state)
+        for other in states[1:]:
+            np.testing.assert_allclose(states[0].x, other.x, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(states[0].v, other.v, rtol=0, atol=1e-8)
+
+    return check
+
+
+@pytest.fixture(scope="session")
 def small_runs(tmp_path_factory):
     """Two short dam-break files written by `jaxflip.runner` (2D at 16 cells, 3D at 10)."""
     from jaxflip import runner

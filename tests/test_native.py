@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxflip
 from jaxflip import advect, grid, native, transfer
 from jaxflip.config import Config
 
@@ -120,17 +119,8 @@ def test_the_native_splat_vmaps(rng):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_a_dam_break_runs_the_same_with_either_splat(dim):
-    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 10)
-    states = []
-    for kernel in ("native", "xla"):
-        step = jaxflip.make_step(scene.config.replace(transfer_kernels=kernel))
-        state = scene.state
-        for _ in range(10):
-            state = step(state, scene.params)
-        states.append(state)
-    np.testing.assert_allclose(states[0].x, states[1].x, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(states[0].v, states[1].v, rtol=0, atol=1e-8)
+def test_a_dam_break_runs_the_same_with_either_splat(dim, assert_same_dam_break):
+    assert_same_dam_break(dim, "transfer_kernels", ("native", "xla"))
 
 
 def test_an_unavailable_kernel_falls_back_to_xla_with_one_warning(monkeypatch, rng):

@@ -144,17 +144,8 @@ def test_the_native_solve_vmaps(rng):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_a_dam_break_runs_the_same_with_either_multigrid_kernel(dim):
-    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 10, cg_tol=1e-12)
-    states = []
-    for kernel in ("native", "xla"):
-        step = jaxflip.make_step(scene.config.replace(multigrid_kernel=kernel))
-        state = scene.state
-        for _ in range(10):
-            state = step(state, scene.params)
-        states.append(state)
-    np.testing.assert_allclose(states[0].x, states[1].x, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(states[0].v, states[1].v, rtol=0, atol=1e-8)
+def test_a_dam_break_runs_the_same_with_either_multigrid_kernel(dim, assert_same_dam_break):
+    assert_same_dam_break(dim, "multigrid_kernel", ("native", "xla"), cg_tol=1e-12)
 
 
 def test_an_unavailable_kernel_solves_with_xla_and_one_warning(monkeypatch, rng):
