@@ -162,6 +162,20 @@ def test_an_unavailable_kernel_solves_with_xla_and_one_warning(monkeypatch, rng)
         projection.solve_pressure(b, system, config)
 
 
+def test_rows_longer_than_the_kernel_takes_are_solved_by_xla(rng):
+    # The kernel keeps per-row scratch of native.MAX_ROW cells; a longer last axis must
+    # still solve (by XLA), not fail.
+    system = _system((5, native.MAX_ROW + 3), rng)
+    config = jaxflip.Config(dim=2, shape=(5, native.MAX_ROW + 3), dx=0.1, dt=0.01, cg_tol=1e-8)
+    b = _residual_vector(system, rng, jnp.float64)
+    p, info = projection.solve_pressure(b, system, config)
+    expected, expected_info = projection.solve_pressure(
+        b, system, config.replace(multigrid_kernel="xla")
+    )
+    np.testing.assert_array_equal(p, expected)
+    assert int(info.iterations) == int(expected_info.iterations) > 0
+
+
 def test_multigrid_kernel_is_validated():
     with pytest.raises(ValueError, match="multigrid_kernel"):
         jaxflip.Config(dim=2, shape=(8, 8), dx=0.1, dt=0.01, multigrid_kernel="cuda")

@@ -77,10 +77,11 @@ TARGETS = {
     },
 }
 MAX_CHANNELS = 4
+MAX_ROW = 4096  # cells along the last axis the V-cycle kernel takes (its per-row scratch)
 
 
 class NativeBuildError(RuntimeError):
-    """The C++ transfer kernel could not be compiled or loaded."""
+    """The C++ kernels could not be compiled or loaded."""
 
 
 def cache_dir() -> pathlib.Path:
@@ -289,12 +290,13 @@ def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, omega: float, default):
         the cells not solved for) and its d face-coefficient arrays [*shape_l + e_a].
       sweeps, coarse_sweeps: Jacobi sweeps per side of each level, and on the coarsest.
       omega: the Jacobi damping, in (0, 1].
-      default: r -> z, the XLA cycle, lowered on platforms other than the CPU and where the
-        kernel is unusable (with one warning when it could not be built).
+      default: r -> z, the XLA cycle, lowered on platforms other than the CPU, for rows
+        longer than `MAX_ROW` cells and where the kernel is unusable (with one warning when
+        it could not be built).
 
     Returns: z [*shape], 0 off the solved cells. Not differentiable (a preconditioner).
     """
-    if np.dtype(r.dtype) not in TARGETS:
+    if np.dtype(r.dtype) not in TARGETS or r.shape[-1] > MAX_ROW:
         return default(r)
     reason = _registered()
     if reason is not None:
@@ -331,13 +333,13 @@ def mgpcg(
     Args:
       b: [*shape] right-hand side (0 off the solved cells), float32 or float64.
       levels, sweeps, coarse_sweeps, omega: as in `v_cycle`.
-      default: b -> (x, iterations, residual), the XLA solve, lowered on platforms other than
-        the CPU and where the kernel is unusable.
+      default: b -> (x, iterations, residual), the XLA solve, lowered where `v_cycle` lowers
+        its default.
 
     Returns: x [*shape], iterations [] int32, residual [] (relative, b's dtype). Not
     differentiable: use it as the `solve` of `lax.custom_linear_solve`.
     """
-    if np.dtype(b.dtype) not in TARGETS:
+    if np.dtype(b.dtype) not in TARGETS or b.shape[-1] > MAX_ROW:
         return default(b)
     reason = _registered()
     if reason is not None:

@@ -8,10 +8,10 @@
 // Arguments: r [*shape], then per level, fine to coarse, its diagonal (0 off the cells that
 // are solved for: the zero marks them) and its d face-coefficient arrays; the attribute omega
 // is the Jacobi damping. The smoother computes omega / diagonal where it needs it rather than
-// reading it from a second array: one stream fewer in every sweep. A 2D grid is handled as a 3D one with
-// one cell along a leading axis that has no faces. The preconditioner is never
+// reading it from a second array: one stream fewer in every sweep. A 2D grid is handled as a
+// 3D one with one cell along a leading axis that has no faces. The preconditioner is never
 // differentiated (it is only applied inside `lax.custom_linear_solve`), so only values are
-// computed here.
+// computed here. `JaxflipMGPCG*` runs the whole preconditioned CG around the cycle.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -130,14 +130,14 @@ class Team {
 template <typename T>
 struct Level {
   int64_t n[3];
-  bool axis0;  // false for a 2D grid (one cell along axis 0, no faces there)
+  bool axis0;         // false for a 2D grid (one cell along axis 0, no faces there)
   T omega;            // Jacobi damping
-  const T* diagonal;  // 0 off the solved cells
-  const T* face[3];  // face[a]: [n + e_a], nullptr where the axis has no faces
-  T* z;              // padded iterate
-  T* z_next;         // padded, the other half of the Jacobi ping-pong
-  T* r;              // right-hand side [n0 n1 n2] (level 0: the input)
-  T* residual;       // [n0 n1 n2]
+  const T* diagonal;  // [n0 n1 n2], 0 off the solved cells
+  const T* face[3];   // face[a]: [n + e_a], nullptr where the axis has no faces
+  T* z;               // padded iterate
+  T* z_next;          // padded, the other half of the Jacobi ping-pong
+  T* r;               // right-hand side [n0 n1 n2] (level 0: the input)
+  T* residual;        // [n0 n1 n2]
 
   int64_t cells() const { return n[0] * n[1] * n[2]; }
   int64_t rows() const { return n[0] * n[1]; }
