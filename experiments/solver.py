@@ -112,7 +112,9 @@ def iterations_section(sizes, repeats=3):
         + head
         + body
         + "\nBest of 3 solves after compiling; one V-cycle (2 damped-Jacobi "
-        "sweeps before and after, 24 on the coarsest level) per MGPCG iteration.\n"
+        "sweeps before and after, 24 on the coarsest level) per MGPCG iteration. MGPCG runs "
+        "as the default `Config.multigrid_kernel` chooses (on the CPU the compiled kernel, "
+        "`jaxflip.native.mgpcg`); Jacobi-PCG is XLA's loop.\n"
     )
 
 
