@@ -134,11 +134,12 @@ class Config:
         use with the system compiler; XLA with one warning where they cannot be built, and
         always on other platforms); "xla" - XLA's scatter-add and gather. The same sums up
         to float rounding; derivatives are XLA's either way.
-      multigrid_kernel: how the multigrid V-cycle preconditioner runs: "native" (the default)
-        - one compiled C++ call per cycle on CPU runs (`jaxflip.native`, as above); "xla" -
-        the cycle as XLA operations. The same operator up to float rounding, so the same
-        iterations and solution to the solver tolerance; the preconditioner is never
-        differentiated (the adjoint is a second solve).
+      multigrid_kernel: how the multigrid-preconditioned CG (preconditioner "multigrid")
+        runs: "native" (the default) - the whole solve, V-cycles and CG, as one compiled C++
+        call on CPU runs (`jaxflip.native.mgpcg`; XLA with one warning where it cannot be
+        built, and always on other platforms); "xla" - as XLA operations. The same iterates
+        up to float rounding, so the same iterations and solution to the solver tolerance;
+        the solve is never differentiated (the adjoint is a second solve).
     """
 
     dim: int
