@@ -162,18 +162,26 @@ def test_an_unavailable_kernel_solves_with_xla_and_one_warning(monkeypatch, rng)
         projection.solve_pressure(b, system, config)
 
 
-def test_rows_longer_than_the_kernel_takes_are_solved_by_xla(rng):
-    # The kernel keeps per-row scratch of native.MAX_ROW cells; a longer last axis must
-    # still solve (by XLA), not fail.
-    system = _system((5, native.MAX_ROW + 3), rng)
-    config = jaxflip.Config(dim=2, shape=(5, native.MAX_ROW + 3), dx=0.1, dt=0.01, cg_tol=1e-8)
-    b = _residual_vector(system, rng, jnp.float64)
-    p, info = projection.solve_pressure(b, system, config)
-    expected, expected_info = projection.solve_pressure(
-        b, system, config.replace(multigrid_kernel="xla")
+def test_rows_longer_than_the_kernel_takes_go_to_the_xla_path():
+    # The kernel keeps per-row scratch of native.MAX_ROW cells; a longer last axis must take
+    # the XLA default (here a marker), not reach the kernel and fail there.
+    n = native.MAX_ROW + 1
+    b = jnp.ones((3, n))
+    levels = [(jnp.ones((3, n)), jnp.ones((4, n)), jnp.ones((3, n + 1)))]
+    z = native.v_cycle(b, levels, 2, multigrid.COARSE_SWEEPS, multigrid.OMEGA, lambda r: -r)
+    np.testing.assert_array_equal(z, -b)
+    x, iterations, _ = native.mgpcg(
+        b,
+        levels,
+        2,
+        multigrid.COARSE_SWEEPS,
+        multigrid.OMEGA,
+        1e-6,
+        10,
+        lambda b: (-b, jnp.int32(7), jnp.sum(b)),
     )
-    np.testing.assert_array_equal(p, expected)
-    assert int(info.iterations) == int(expected_info.iterations) > 0
+    np.testing.assert_array_equal(x, -b)
+    assert int(iterations) == 7
 
 
 def test_multigrid_kernel_is_validated():
