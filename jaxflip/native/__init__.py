@@ -28,9 +28,9 @@ How they are used:
 - The library is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
   against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default `~/.cache/jaxflip`)
   for this CPU, keyed by a hash of the sources, the flags, the jaxlib version and the CPU's
-  features, so it is built once per machine and environment (~5 s). Where it cannot be
-  built the XLA path is used with one `RuntimeWarning` naming the reason; `JAXFLIP_NATIVE=0`
-  turns the kernels off without a warning.
+  features, so it is built once per machine and environment (10-20 s on 2 cores). Where it
+  cannot be built the XLA path is used with one `RuntimeWarning` naming the reason;
+  `JAXFLIP_NATIVE=0` turns the kernels off without a warning.
 
 The two paths agree to float rounding (sums are taken in a different order): see
 tests/test_native.py and tests/test_native_multigrid.py.
