@@ -23,7 +23,7 @@ WALL_RESPONSES = ("reflect", "thesis")
 TRANSFERS = ("flip", "apic")
 COLLIDER_RESPONSES = ("thesis", "reflect", "slip")
 COLLIDER_FACES = ("fractional", "binary")
-TRANSFER_KERNELS = ("native", "xla")  # also the choices of multigrid_kernel
+KERNELS = ("native", "xla")  # transfer_kernels and multigrid_kernel
 MIN_CELLS_PER_AXIS = 4
 
 
@@ -283,8 +283,8 @@ class Config:
             "collider_margin",
             check_finite_number("collider_margin", self.collider_margin, low=0.0, high=0.5),
         )
-        check_choice("transfer_kernels", self.transfer_kernels, TRANSFER_KERNELS)
-        check_choice("multigrid_kernel", self.multigrid_kernel, TRANSFER_KERNELS)
+        check_choice("transfer_kernels", self.transfer_kernels, KERNELS)
+        check_choice("multigrid_kernel", self.multigrid_kernel, KERNELS)
 
     @property
     def domain_size(self) -> tuple[float, ...]:

@@ -276,6 +276,18 @@ def conjugate_gradient(matvec, b, precondition, tol: float, max_iter: int):
     return x, SolveInfo(iterations=k, residual=residual)
 
 
+def _preconditioner(system: PressureSystem, config: Config):
+    """r -> M^-1 r for the XLA conjugate gradients: Jacobi, the XLA V-cycle, or none."""
+    if config.preconditioner == "jacobi":
+        inverse_diagonal = 1.0 / system.diagonal
+        return lambda r: r * inverse_diagonal
+    if config.preconditioner == "multigrid":
+        from jaxflip import multigrid  # multigrid builds on this module
+
+        return multigrid.make_preconditioner(system, sweeps=config.mg_sweeps)
+    return lambda r: r
+
+
 def solve_pressure(
     b: jnp.ndarray, system: PressureSystem, config: Config
 ) -> tuple[jnp.ndarray, SolveInfo]:
@@ -286,28 +298,16 @@ def solve_pressure(
 
     Returns: p [*shape] (0 off the fluid cells) and the forward `SolveInfo`.
     """
-    solve = None
-    if config.preconditioner == "jacobi":
-        inverse_diagonal = 1.0 / system.diagonal
-
-        def precondition(r):
-            return r * inverse_diagonal
-    elif config.preconditioner == "multigrid":
-        from jaxflip import multigrid  # multigrid builds on this module
-
-        if config.multigrid_kernel == "native":
-            solve = multigrid.native_solve(system, config)
-        else:
-            precondition = multigrid.make_preconditioner(system, sweeps=config.mg_sweeps)
-    else:
-
-        def precondition(r):
-            return r
 
     def matvec(p):
         return apply_pressure_operator(p, system)
 
-    if solve is None:
+    if config.preconditioner == "multigrid" and config.multigrid_kernel == "native":
+        from jaxflip import multigrid  # multigrid builds on this module
+
+        solve = multigrid.native_solve(system, config)
+    else:
+        precondition = _preconditioner(system, config)
 
         def solve(mv, rhs):
             return conjugate_gradient(mv, rhs, precondition, config.cg_tol, config.cg_max_iter)

@@ -280,6 +280,18 @@ def _native_jvp(kind, config, lattice_shape, offset, primals, tangents):
     return value, tangent
 
 
+def _solver_kernel_takes(r) -> bool:
+    """Whether the V-cycle kernel can run on `r`: float32/64, rows of at most `MAX_ROW`
+    cells, and the library usable (warns once where it could not be built)."""
+    if np.dtype(r.dtype) not in TARGETS or r.shape[-1] > MAX_ROW:
+        return False
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return False
+    return True
+
+
 def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, omega: float, default):
     """One multigrid V-cycle z = M^-1 r by the compiled kernel (`vcycle_kernel.cc`).
 
@@ -296,11 +308,7 @@ def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, omega: float, default):
 
     Returns: z [*shape], 0 off the solved cells. Not differentiable (a preconditioner).
     """
-    if np.dtype(r.dtype) not in TARGETS or r.shape[-1] > MAX_ROW:
-        return default(r)
-    reason = _registered()
-    if reason is not None:
-        _warn_unavailable(reason)
+    if not _solver_kernel_takes(r):
         return default(r)
     arrays = [a for level in levels for a in level]
     target = TARGETS[np.dtype(r.dtype)]["vcycle"]
@@ -339,11 +347,7 @@ def mgpcg(
     Returns: x [*shape], iterations [] int32, residual [] (relative, b's dtype). Not
     differentiable: use it as the `solve` of `lax.custom_linear_solve`.
     """
-    if np.dtype(b.dtype) not in TARGETS or b.shape[-1] > MAX_ROW:
-        return default(b)
-    reason = _registered()
-    if reason is not None:
-        _warn_unavailable(reason)
+    if not _solver_kernel_takes(b):
         return default(b)
     arrays = [a for level in levels for a in level]
     target = TARGETS[np.dtype(b.dtype)]["mgpcg"]
