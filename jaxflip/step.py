@@ -29,9 +29,10 @@ geometry (domain walls, `config.colliders` as open face fractions and solid cell
 derived from the config on the host, once, by `boundary.make_geometry`. With
 `config.max_substeps > config.substeps` the count adapts: when the fastest particle would
 cross more than `config.cfl` cells, the step takes `n = ceil(...)` substeps (between
-`substeps` and `max_substeps`) in a fixed-length `lax.scan` with a `lax.cond` skip — jit
-friendly and reverse-mode differentiable. With `max_substeps == substeps` the schedule is
-fixed, which is the cheaper choice for gradients (see `rollout`).
+`substeps` and `max_substeps`): evaluated, a `lax.while_loop` of n substeps; differentiated,
+a fixed-length `lax.scan` with a `lax.cond` skip, which reverse mode can transpose (see
+`_adaptive_substeps`). With `max_substeps == substeps` the schedule is fixed, which is the
+cheaper choice for gradients (see `rollout`).
 """
 
 from __future__ import annotations
@@ -166,6 +167,63 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     return jnp.clip(n, config.substeps, config.max_substeps).astype(jnp.int32)
 
 
+def _one_substep(carry, acceleration, params: Params, geometry, dt, config: Config):
+    """`_substep` on the loop carry (x, v, affine, alive, t): returns (carry, stats)."""
+    x, v, affine, alive, t = carry
+    x, v, affine, alive, stats = _substep(
+        x, v, affine, alive, acceleration, params, t, dt, config, geometry
+    )
+    return (x, v, affine, alive, t + dt), stats
+
+
+def _adaptive_substeps(config: Config, carry, acceleration, params, geometry, n, dt):
+    """`n` substeps of `dt` (n <= config.max_substeps traced); returns (carry, worst stats).
+
+    Evaluated, this is a `lax.while_loop` of exactly n substeps. Differentiated (forward or
+    reverse), it is a fixed-length scan of max_substeps with the iterations past n skipped
+    by `lax.cond`, each substep a checkpoint unit, so that reverse mode only keeps each
+    substep's inputs and a skipped iteration costs next to nothing going backward. Both
+    compute the same substeps; the while loop spares the plain forward run the skipped
+    iterations, whose conds still copy the particle arrays (performance.md, row 22).
+    """
+
+    def one(c, acceleration, params, geometry, dt):
+        return _one_substep(c, acceleration, params, geometry, dt, config)
+
+    def scanned(carry, acceleration, params, geometry, n, dt):
+        checkpointed = jax.checkpoint(one)
+
+        def maybe(carry_and_stats, k):
+            c, worst = carry_and_stats
+
+            def run(c):
+                c, s = checkpointed(c, acceleration, params, geometry, dt)
+                return c, _worst(worst, s)
+
+            return lax.cond(k < n, run, lambda c: (c, worst), c), None
+
+        zeros = StepStats.zeros(dt.dtype)
+        (carry, stats), _ = lax.scan(maybe, (carry, zeros), jnp.arange(config.max_substeps))
+        return carry, stats
+
+    @jax.custom_jvp
+    def looped(carry, acceleration, params, geometry, n, dt):
+        def body(k_carry_stats):
+            k, c, worst = k_carry_stats
+            c, s = one(c, acceleration, params, geometry, dt)
+            return k + 1, c, _worst(worst, s)
+
+        start = (jnp.zeros((), jnp.int32), carry, StepStats.zeros(dt.dtype))
+        _, carry, stats = lax.while_loop(lambda kcs: kcs[0] < n, body, start)
+        return carry, stats
+
+    @looped.defjvp
+    def _(primals, tangents):
+        return jax.jvp(scanned, primals, tangents)
+
+    return looped(carry, acceleration, params, geometry, n, dt)
+
+
 def step_pure(
     state: State,
     params: Params,
@@ -190,13 +248,6 @@ def step_pure(
     solid_cells = geometry[0]
     acceleration = forces.accelerations(state.colour, params)
 
-    def one(carry, dt):
-        x, v, affine, alive, t = carry
-        x, v, affine, alive, stats = _substep(
-            x, v, affine, alive, acceleration, params, t, dt, config, geometry
-        )
-        return (x, v, affine, alive, t + dt), stats
-
     affine = state.affine
     if config.transfer == "apic" and affine.shape[1:] != (config.dim, config.dim):
         affine = jnp.zeros((state.x.shape[0], config.dim, config.dim), dtype)  # start APIC
@@ -204,29 +255,17 @@ def step_pure(
     if config.max_substeps == config.substeps:
         # Fixed schedule: a plain scan, the cheapest to differentiate.
         dt = jnp.asarray(config.dt / config.substeps, dtype)
-        carry, per_substep = lax.scan(lambda c, _: one(c, dt), carry, None, length=config.substeps)
+        carry, per_substep = lax.scan(
+            lambda c, _: _one_substep(c, acceleration, params, geometry, dt, config),
+            carry,
+            None,
+            length=config.substeps,
+        )
         stats = _worst_of(per_substep)
     else:
-        # Adaptive: n substeps of dt / n, n chosen from the current speed. The loop has the
-        # fixed length max_substeps with the unused iterations skipped by lax.cond; each
-        # substep is a checkpoint unit so that reverse mode only keeps its inputs, and a
-        # skipped iteration costs next to nothing going backward.
         n = substep_count(state, params, config)
         dt = jnp.asarray(config.dt, dtype) / n.astype(dtype)
-        checkpointed = jax.checkpoint(one)
-
-        def maybe(carry_and_stats, k):
-            carry, worst = carry_and_stats
-
-            def run(c):
-                c, s = checkpointed(c, dt)
-                return c, _worst(worst, s)
-
-            return lax.cond(k < n, run, lambda c: (c, worst), carry), None
-
-        (carry, stats), _ = lax.scan(
-            maybe, (carry, StepStats.zeros(dtype)), jnp.arange(config.max_substeps)
-        )
+        carry, stats = _adaptive_substeps(config, carry, acceleration, params, geometry, n, dt)
     x, v, affine, alive, _ = carry
     colour = state.colour
     if config.reseed_every:

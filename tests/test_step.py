@@ -1,6 +1,7 @@
 """Physics of the whole step: rest, free fall, FLIP vs PIC, substeps, compilation."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -96,6 +97,32 @@ def test_substeps_keep_particles_within_the_cfl_limit():
     assert int(state.stats.substeps) >= 3
     assert float(state.stats.max_cfl) <= 1.0 + 1e-9
     assert float(state.t) == pytest.approx(1 / 60)
+
+
+def test_an_adaptive_step_evaluated_is_its_differentiated_form():
+    """Evaluated, the adaptive substeps are a while loop of n substeps; under jax.jvp (and so
+    under grad) a scan of max_substeps with the rest skipped. Same substeps, same state."""
+    scene = jaxflip.scenes.blob(
+        dim=2, resolution=32, centre=(0.3, 0.5), radius=0.1, velocity=(6.0, 0.0), dt=1 / 60, cfl=1.0
+    )
+    step = jaxflip.make_step(scene.config)
+    evaluated = step(scene.state, scene.params)
+    assert 3 <= int(evaluated.stats.substeps) < scene.config.max_substeps
+    tangent = jax.tree_util.tree_map(jnp.zeros_like, scene.params)
+    tangent = tangent.replace(gravity=jnp.array([1.0, 0.0]))
+    differentiated, moved = jax.jvp(lambda p: step(scene.state, p), (scene.params,), (tangent,))
+    for name in ("x", "v", "alive", "t"):
+        np.testing.assert_allclose(
+            getattr(differentiated, name), getattr(evaluated, name), rtol=1e-12, atol=1e-14
+        )
+    assert int(differentiated.stats.substeps) == int(evaluated.stats.substeps)
+    # The tangent is the push of sideways gravity on a free blob: n substeps of h = T / n,
+    # each adding g h to the velocity before moving by it, give dx/dg_x = T^2 (n + 1) / 2n.
+    n = int(evaluated.stats.substeps)
+    alive = np.asarray(evaluated.alive)
+    push = np.asarray(moved.x)[alive]
+    np.testing.assert_allclose(push[:, 0], float(evaluated.t) ** 2 * (n + 1) / (2 * n), rtol=1e-6)
+    np.testing.assert_allclose(push[:, 1], 0.0, atol=1e-9)
 
 
 def test_solver_diagnostics_are_recorded():
