@@ -102,3 +102,14 @@ def test_the_multigrid_kernel_comparison_reports_same_iterations(tmp_path):
     assert xla == compiled
     difference = float(rows["one V-cycle"].split("max rel. difference ")[1].split(" |")[0])
     assert difference < 1e-5
+
+
+def test_the_substep_schedule_comparison_writes_both_schedules(tmp_path):
+    import substep_schedule
+
+    out = tmp_path / "schedule.md"
+    assert substep_schedule.main(["--sizes", "2:16", "--rounds", "1", "--out", str(out)]) == 0
+    rows = [line.split(" | ") for line in out.read_text().splitlines() if "2D 16x16" in line]
+    assert [row[2] for row in rows] == ["adaptive", "fixed"]
+    assert rows[1][3] == "1.00"  # the fixed schedule: one substep per step
+    assert all(float(row[4]) > 0 for row in rows)
