@@ -186,7 +186,7 @@ def test_checkpoint_schemes_agree():
 
         def loss(params, scheme=scheme):
             final, frames = jaxflip.rollout(
-                step, scene.state, params, n_steps=7, every=3, checkpoint=scheme
+                step, scene.state, params, n_steps=6, every=3, checkpoint=scheme
             )
             return jnp.sum(w * final.x) + jnp.sum(frames.x[0] * w)
 

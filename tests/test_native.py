@@ -1,5 +1,6 @@
 """The compiled transfer kernels: XLA's sums, XLA's derivatives, and a clear fallback."""
 
+import os
 import warnings
 
 import jax
@@ -83,12 +84,13 @@ def test_native_transfer_derivatives_are_the_xla_derivatives(dim, rng):
             grid_part = sum(jnp.sum(w * ua) for w, ua in zip(weights, u, strict=True))
             return grid_part + jnp.sum(v_new**2) + jnp.sum(jnp.sin(3.0 * x_new))
 
-        return f
+        return jax.jit(f)
 
+    ours_loss, xla_loss = loss(native_config), loss(xla_config)
     args = (x, v, 0.9)
-    np.testing.assert_allclose(loss(native_config)(*args), loss(xla_config)(*args), rtol=1e-12)
-    ours = jax.grad(loss(native_config), argnums=(0, 1, 2))(*args)
-    xla = jax.grad(loss(xla_config), argnums=(0, 1, 2))(*args)
+    np.testing.assert_allclose(ours_loss(*args), xla_loss(*args), rtol=1e-12)
+    ours = jax.grad(ours_loss, argnums=(0, 1, 2))(*args)
+    xla = jax.grad(xla_loss, argnums=(0, 1, 2))(*args)
     for a, b in zip(ours, xla, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
     tangents = (
@@ -96,13 +98,13 @@ def test_native_transfer_derivatives_are_the_xla_derivatives(dim, rng):
         jnp.asarray(rng.normal(size=v.shape)),
         0.3,
     )
-    _, forward = jax.jvp(loss(native_config), args, tangents)
-    _, forward_xla = jax.jvp(loss(xla_config), args, tangents)
+    _, forward = jax.jvp(ours_loss, args, tangents)
+    _, forward_xla = jax.jvp(xla_loss, args, tangents)
     np.testing.assert_allclose(forward, forward_xla, rtol=1e-10)
     # And the derivative is a derivative: central differences along the tangent.
     h = 1e-6
-    plus = loss(native_config)(*(a + h * t for a, t in zip(args, tangents, strict=True)))
-    minus = loss(native_config)(*(a - h * t for a, t in zip(args, tangents, strict=True)))
+    plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
+    minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
     np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
 
 
@@ -149,10 +151,14 @@ def test_a_failing_compiler_is_reported_with_its_output(tmp_path):
     assert not list(tmp_path.glob("*.so*"))  # no half-written library left behind
 
 
-def test_the_built_library_is_reused(tmp_path):
-    first = native.build(tmp_path, "c++")
+def test_the_built_library_is_reused():
+    # The library this session loaded (built into the cache by the first kernel call, on a
+    # clean checkout); building again into the same folder needs no compiler and leaves it.
+    if not native.available():
+        pytest.skip(f"native kernel unavailable: {native.unavailable_reason()}")
+    first = native.build(native.cache_dir(), os.environ.get("CXX", "c++"))
     stamp = first.stat().st_mtime_ns
-    assert native.build(tmp_path, "/nonexistent/c++") == first  # no compiler needed now
+    assert native.build(native.cache_dir(), "/nonexistent/c++") == first
     assert first.stat().st_mtime_ns == stamp
 
 
