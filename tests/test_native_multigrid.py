@@ -19,12 +19,13 @@ pytestmark = pytest.mark.skipif(
 SHAPES = [(13, 18), (9, 12, 10), (136, 130)]
 
 
-def _system(shape, rng, dtype=jnp.float64):
+def _system(shape, rng, dtype=jnp.float64, region=None):
     """A pressure system with every feature: a random fluid/air/solid mix, walls, fractional
-    faces cut by a collider and ghost-fluid surface factors."""
+    faces cut by a collider and ghost-fluid surface factors; fluid only inside the optional
+    [*shape] bool `region`."""
     dim = len(shape)
     cells = rng.uniform(size=shape)
-    fluid = jnp.asarray(cells < 0.6)
+    fluid = jnp.asarray((cells < 0.6) & (True if region is None else region))
     solid = cells > 0.93
     faces = []
     for axis, n in enumerate(shape):
@@ -87,6 +88,52 @@ def test_the_native_solve_takes_the_xla_iterations(shape, rng):
     # The solution solves the system (the kernel's own residual is not taken on trust).
     ax = projection.apply_pressure_operator(p_native, system)
     assert float(jnp.linalg.norm(ax - b) / jnp.linalg.norm(b)) <= 1e-9
+
+
+def _regions(shape):
+    """Two fluid regions of `shape`: a dam-break corner block plus a thin floor layer and a
+    single cell at the far end of a row; then a column elsewhere. Most rows hold no fluid,
+    and most of the others only part of a row (the kernel works on each row's span)."""
+    index = np.indices(shape)
+    first = (index[0] < shape[0] // 3) & (index[-1] < shape[-1] // 2)
+    first |= index[1] == 0 if len(shape) == 3 else index[0] == shape[0] - 1
+    first[(0,) * (len(shape) - 1) + (shape[-1] - 1,)] = True
+    second = (abs(index[0] - shape[0] // 2) <= 1) & (index[-1] >= shape[-1] - 3)
+    return first, second
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_sparse_fluid_and_a_moved_fluid_match_xla(shape, rng):
+    """The compiled cycle and solve against XLA's where little of the grid is fluid, and
+    again after the fluid moved: the kernel's scratch then holds the last call's values on
+    cells that are no longer solved for."""
+    config = jaxflip.Config(dim=len(shape), shape=shape, dx=0.1, dt=0.01, cg_tol=1e-10)
+    kernels = ("xla", "native")
+    cycle = {
+        k: jax.jit(lambda system, r, k=k: multigrid.make_preconditioner(system, kernel=k)(r))
+        for k in kernels
+    }
+    configs = {k: config.replace(multigrid_kernel=k) for k in kernels}
+    solve = {
+        k: jax.jit(lambda system, r, k=k: projection.solve_pressure(r, system, configs[k]))
+        for k in kernels
+    }
+    for region in _regions(shape):
+        system = _system(shape, rng, region=region)
+        assert 0 < int(jnp.sum(system.fluid)) < 0.4 * np.prod(shape)
+        r = _residual_vector(system, rng, jnp.float64)
+        xla, compiled = cycle["xla"](system, r), cycle["native"](system, r)
+        np.testing.assert_allclose(compiled, xla, rtol=0, atol=1e-12 * float(jnp.max(abs(xla))))
+        assert not np.any(np.asarray(compiled)[~np.asarray(system.fluid)])
+        solutions = {k: solve[k](system, r) for k in kernels}
+        (p_xla, info_xla), (p_native, info_native) = solutions["xla"], solutions["native"]
+        assert int(info_native.iterations) == int(info_xla.iterations)
+        # (A small island can converge to rounding level, ~1e-18, where only atol means much.)
+        np.testing.assert_allclose(info_native.residual, info_xla.residual, rtol=1e-3, atol=1e-15)
+        assert float(info_native.residual) <= 1e-10
+        scale = float(jnp.max(jnp.abs(p_xla)))
+        np.testing.assert_allclose(p_native, p_xla, rtol=0, atol=1e-9 * scale)
+        assert not np.any(np.asarray(p_native)[~np.asarray(system.fluid)])
 
 
 def test_the_native_solve_stops_at_max_iter_and_on_a_zero_rhs(rng):

@@ -12,6 +12,11 @@
 // 3D one with one cell along a leading axis that has no faces. The preconditioner is never
 // differentiated (it is only applied inside `lax.custom_linear_solve`), so only values are
 // computed here. `JaxflipMGPCG*` runs the whole preconditioned CG around the cycle.
+//
+// Only the solved cells change, so every pass after a call's first (which zeroes the
+// scratch and finds, per row, the span from its first to its last solved cell) runs over
+// those spans alone. A liquid fills a small part of its box (a 3D dam break ~10 % of the
+// cells), and sweeping whole rows had made the solve 3x slower than it needed to be.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -138,6 +143,13 @@ struct Level {
   T* z_next;          // padded, the other half of the Jacobi ping-pong
   T* r;               // right-hand side [n0 n1 n2] (level 0: the input)
   T* residual;        // [n0 n1 n2]
+  // The solved cells of row q = i n1 + j lie in [lo[q], hi[q]); `active` lists the rows with
+  // any, and `active_cells` counts the cells of their spans. Every pass but the zeroing at
+  // the start of a call runs over these spans only: a dam break solves for ~10 % of a 3D
+  // box, and everything outside the spans stays 0 (see `zero_and_find_spans`).
+  std::vector<int32_t> lo, hi;
+  std::vector<int64_t> active;
+  int64_t active_cells = 0;
 
   int64_t cells() const { return n[0] * n[1] * n[2]; }
   int64_t rows() const { return n[0] * n[1]; }
@@ -168,9 +180,24 @@ void for_rows(Team& team, const Level<T>& level, const F& row) {
   });
 }
 
-// (A z) along row (i, j) into out[0 .. n2): diagonal * z - sum over faces of c_f z_nb.
+// Calls row(i, j, lo, hi) for the rows with solved cells, [lo, hi) their span, in chunks.
+template <typename T, typename F>
+void for_spans(Team& team, const Level<T>& level, const F& row) {
+  const int64_t rows = static_cast<int64_t>(level.active.size());
+  const int64_t chunks =
+      level.active_cells >= kParallelCells ? std::min<int64_t>(rows, 16) : std::min<int64_t>(rows, 1);
+  team.run(chunks, [&](int64_t chunk) {
+    for (int64_t a = rows * chunk / chunks; a < rows * (chunk + 1) / chunks; ++a) {
+      const int64_t q = level.active[a];
+      row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
+    }
+  });
+}
+
+// (A z) along row (i, j) into out[lo .. hi): diagonal * z - sum over faces of c_f z_nb.
 template <typename T>
-inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* out) {
+inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, int64_t lo, int64_t hi,
+                      T* out) {
   const int64_t n1 = L.n[1], n2 = L.n[2];
   const int64_t cell = (i * n1 + j) * n2;
   const T* zc = z + L.padded_row(i, j);
@@ -179,7 +206,7 @@ inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* ou
   const T* c1 = L.face[1] + (i * (n1 + 1) + j) * n2;
   const T* zj_lo = zc - (n2 + 2);
   const T* zj_hi = zc + (n2 + 2);
-  for (int64_t k = 0; k < n2; ++k) {
+  for (int64_t k = lo; k < hi; ++k) {
     out[k] = d[k] * zc[k] - c2[k] * zc[k - 1] - c2[k + 1] * zc[k + 1] - c1[k] * zj_lo[k] -
              c1[k + n2] * zj_hi[k];
   }
@@ -188,7 +215,7 @@ inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* ou
     const T* c0 = L.face[0] + cell;
     const T* zi_lo = zc - plane;
     const T* zi_hi = zc + plane;
-    for (int64_t k = 0; k < n2; ++k) {
+    for (int64_t k = lo; k < hi; ++k) {
       out[k] -= c0[k] * zi_lo[k] + c0[k + n1 * n2] * zi_hi[k];
     }
   }
@@ -197,19 +224,20 @@ inline void apply_row(const Level<T>& L, const T* z, int64_t i, int64_t j, T* ou
 // The largest row of any level, for the per-row scratch of A z.
 constexpr int64_t kMaxRow = 4096;
 
-// z_next = z + omega / diagonal * (r - A z) on every cell; then z and z_next swap.
+// z_next = z + omega / diagonal * (r - A z) on the solved cells (everywhere else both stay
+// 0); then z and z_next swap.
 template <typename T>
 void jacobi_sweep(Team& team, Level<T>& L) {
-  for_rows(team, L, [&](int64_t i, int64_t j) {
+  for_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
     T az[kMaxRow];
-    apply_row(L, L.z, i, j, az);
+    apply_row(L, L.z, i, j, lo, hi, az);
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
     const T* __restrict__ zc = L.z + L.padded_row(i, j);
     T* __restrict__ out = L.z_next + L.padded_row(i, j);
     const T* __restrict__ d = L.diagonal + cell;
     const T* __restrict__ r = L.r + cell;
     const T omega = L.omega;
-    for (int64_t k = 0; k < L.n[2]; ++k) {
+    for (int64_t k = lo; k < hi; ++k) {
       out[k] = zc[k] + inverse_diagonal(omega, d[k]) * (r[k] - az[k]);
     }
   });
@@ -219,22 +247,22 @@ void jacobi_sweep(Team& team, Level<T>& L) {
 // The first sweep from z = 0 needs no operator: z = omega / diagonal * r.
 template <typename T>
 void jacobi_from_zero(Team& team, Level<T>& L) {
-  for_rows(team, L, [&](int64_t i, int64_t j) {
+  for_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
     T* __restrict__ out = L.z + L.padded_row(i, j);
     const T* __restrict__ d = L.diagonal + cell;
     const T* __restrict__ r = L.r + cell;
-    for (int64_t k = 0; k < L.n[2]; ++k) out[k] = inverse_diagonal(L.omega, d[k]) * r[k];
+    for (int64_t k = lo; k < hi; ++k) out[k] = inverse_diagonal(L.omega, d[k]) * r[k];
   });
 }
 
 template <typename T>
 void residual(Team& team, Level<T>& L) {
-  for_rows(team, L, [&](int64_t i, int64_t j) {
+  for_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
     T az[kMaxRow];
-    apply_row(L, L.z, i, j, az);
+    apply_row(L, L.z, i, j, lo, hi, az);
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
-    for (int64_t k = 0; k < L.n[2]; ++k) {
+    for (int64_t k = lo; k < hi; ++k) {
       L.residual[cell + k] = L.diagonal[cell + k] > T(0) ? L.r[cell + k] - az[k] : T(0);
     }
   });
@@ -282,17 +310,20 @@ void restrict_residual(Team& team, const Level<T>& fine, Level<T>& coarse, T sca
   std::vector<Taps<T>> taps[2];  // axes 0 and 1; along the row the pattern is fixed
   for (int a = 0; a < 2; ++a) taps[a] = restriction_taps<T>(coarse.n[a], fine.n[a]);
   const int64_t f1 = fine.n[1], f2 = fine.n[2];
-  for_rows(team, coarse, [&](int64_t I, int64_t J) {
-    // rows[1 + k] is fine cell k; rows[0] and everything past the row's end stay zero.
+  for_spans(team, coarse, [&](int64_t I, int64_t J, int64_t lo, int64_t hi) {
+    // rows[1 + k] is fine cell k; rows[0] and everything past the row's end stay zero. The
+    // coarse cells [lo, hi) read rows[2 lo .. 2 hi + 2), which hold fine cells 2 lo - 1 ..
+    // 2 hi (those inside the row).
     T rows[kMaxRow + 4];
-    for (int64_t k = 0; k < f2 + 3; ++k) rows[k] = T(0);
+    const int64_t k_lo = std::max<int64_t>(2 * lo - 1, 0), k_hi = std::min<int64_t>(2 * hi + 1, f2);
+    for (int64_t k = 2 * lo; k < 2 * hi + 2; ++k) rows[k] = T(0);
     const Taps<T>& a = taps[0][I];
     const Taps<T>& b = taps[1][J];
     for (int ta = 0; ta < a.count; ++ta) {
       for (int tb = 0; tb < b.count; ++tb) {
         const T w = a.weight[ta] * b.weight[tb];
         const T* __restrict__ row = fine.residual + (a.fine[ta] * f1 + b.fine[tb]) * f2;
-        for (int64_t k = 0; k < f2; ++k) rows[1 + k] += w * row[k];
+        for (int64_t k = k_lo; k < k_hi; ++k) rows[1 + k] += w * row[k];
       }
     }
     // Along the row: coarse K takes 1/4, 3/4, 3/4, 1/4 of fine 2K-1 .. 2K+2 (zero outside
@@ -301,13 +332,13 @@ void restrict_residual(Team& team, const Level<T>& fine, Level<T>& coarse, T sca
     const int64_t cell = (I * coarse.n[1] + J) * c2;
     const T* __restrict__ solved = coarse.diagonal + cell;
     T* __restrict__ out = coarse.r + cell;
-    for (int64_t K = 0; K < c2; ++K) {
+    for (int64_t K = lo; K < hi; ++K) {
       const T sum = T(0.25) * rows[2 * K] + T(0.75) * (rows[2 * K + 1] + rows[2 * K + 2]) +
                     T(0.25) * rows[2 * K + 3];
       out[K] = solved[K] > T(0) ? scale * sum : T(0);
     }
-    if (solved[0] > T(0)) out[0] += scale * T(0.25) * rows[1];
-    if (2 * c2 - 1 < f2 && solved[c2 - 1] > T(0)) {
+    if (lo == 0 && solved[0] > T(0)) out[0] += scale * T(0.25) * rows[1];
+    if (hi == c2 && 2 * c2 - 1 < f2 && solved[c2 - 1] > T(0)) {
       out[c2 - 1] += scale * T(0.25) * rows[2 * c2];
     }
   });
@@ -327,27 +358,31 @@ template <typename T>
 void prolong_correction(Team& team, Level<T>& fine, const Level<T>& coarse) {
   const T w[2] = {T(0.75), T(0.25)};
   const int64_t n2 = fine.n[2], c2 = coarse.n[2];
-  for_rows(team, fine, [&](int64_t i, int64_t j) {
+  for_spans(team, fine, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
     int64_t ia[2], ja[2];
     prolongation_pair(i, coarse.n[0], ia);
     prolongation_pair(j, coarse.n[1], ja);
     // blend[1 + K] is coarse cell K, with copies of the end cells at 0 and c2 + 1: the clamp.
+    // The fine pairs K in [lo / 2, pair_hi) read coarse cells K - 1 .. K + 1 of [K_lo, K_hi).
+    const int64_t pairs = n2 / 2;
+    const int64_t pair_hi = std::min<int64_t>((hi + 1) / 2, pairs);
+    const int64_t K_lo = std::max<int64_t>(lo / 2 - 1, 0);
+    const int64_t K_hi = std::min<int64_t>(hi / 2 + 2, c2);
     T blend[kMaxRow + 2];
-    for (int64_t K = 0; K < c2; ++K) blend[1 + K] = T(0);
+    for (int64_t K = K_lo; K < K_hi; ++K) blend[1 + K] = T(0);
     for (int a = 0; a < 2; ++a) {
       for (int b = 0; b < 2; ++b) {
         const T* __restrict__ row = coarse.z + coarse.padded_row(ia[a], ja[b]);
         const T ww = w[a] * w[b];
-        for (int64_t K = 0; K < c2; ++K) blend[1 + K] += ww * row[K];
+        for (int64_t K = K_lo; K < K_hi; ++K) blend[1 + K] += ww * row[K];
       }
     }
-    blend[0] = blend[1];
-    blend[c2 + 1] = blend[c2];
+    if (K_lo == 0) blend[0] = blend[1];
+    if (K_hi == c2) blend[c2 + 1] = blend[c2];
     const int64_t cell = (i * fine.n[1] + j) * n2;
     const T* __restrict__ solved = fine.diagonal + cell;
     T* __restrict__ out = fine.z + fine.padded_row(i, j);
-    const int64_t pairs = n2 / 2;
-    for (int64_t K = 0; K < pairs; ++K) {  // fine 2K and 2K + 1 from coarse K and K -+ 1
+    for (int64_t K = lo / 2; K < pair_hi; ++K) {  // fine 2K and 2K + 1 from coarse K, K -+ 1
       const T even = w[0] * blend[1 + K] + w[1] * blend[K];
       const T odd = w[0] * blend[1 + K] + w[1] * blend[2 + K];
       out[2 * K] += solved[2 * K] > T(0) ? even : T(0);
@@ -357,6 +392,40 @@ void prolong_correction(Team& team, Level<T>& fine, const Level<T>& coarse) {
       out[n2 - 1] += w[0] * blend[1 + pairs] + w[1] * blend[pairs];
     }
   });
+}
+
+// At the start of a call: the iterates, right-hand sides and residuals of every level set to
+// 0 (the scratch holds the last call's, whose solved cells may have been others), and each
+// row's span of solved cells found from the diagonal. The passes after this only write inside
+// the spans, so everything outside them stays 0, as the stencils need.
+template <typename T>
+void zero_and_find_spans(Team& team, Level<T>& L, bool zero_r) {
+  const int64_t n2 = L.n[2];
+  L.lo.assign(L.rows(), 0);
+  L.hi.assign(L.rows(), 0);
+  for_rows(team, L, [&](int64_t i, int64_t j) {
+    const int64_t q = i * L.n[1] + j, cell = q * n2;
+    T* z = L.z + L.padded_row(i, j);
+    T* z_next = L.z_next + L.padded_row(i, j);
+    for (int64_t k = 0; k < n2; ++k) z[k] = z_next[k] = L.residual[cell + k] = T(0);
+    if (zero_r) {
+      for (int64_t k = 0; k < n2; ++k) L.r[cell + k] = T(0);
+    }
+    const T* d = L.diagonal + cell;
+    int64_t lo = 0, hi = n2;
+    while (lo < n2 && !(d[lo] > T(0))) ++lo;
+    while (hi > lo && !(d[hi - 1] > T(0))) --hi;
+    L.lo[q] = static_cast<int32_t>(lo < hi ? lo : 0);
+    L.hi[q] = static_cast<int32_t>(lo < hi ? hi : 0);
+  });
+  L.active.clear();
+  L.active_cells = 0;
+  for (int64_t q = 0; q < L.rows(); ++q) {
+    if (L.hi[q] > L.lo[q]) {
+      L.active.push_back(q);
+      L.active_cells += L.hi[q] - L.lo[q];
+    }
+  }
 }
 
 template <typename T>
@@ -490,9 +559,10 @@ ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result
                                         static_cast<int64_t>(r.element_count()), 0, &h);
   if (error.failure()) return error;
   std::vector<Level<T>>& levels = h.levels;
-  levels[0].r = const_cast<T*>(r.typed_data());  // read only: level 0's r is the input
   Team team;
   if (levels[0].cells() >= kParallelCells) team.start();
+  for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
+  levels[0].r = const_cast<T*>(r.typed_data());  // read only: level 0's r is the input
   const T scale = dim == 2 ? T(1) : T(0.5);  // 2^(2-d)
   v_cycle(team, levels, 0, static_cast<int>(sweeps), static_cast<int>(coarse_sweeps), scale);
   unpad(team, levels[0], levels[0].z, z->typed_data());
@@ -538,6 +608,26 @@ double sum_rows(Team& team, const Level<T>& level, const F& row) {
   return total;
 }
 
+// Sums f(i, j, lo, hi) over the rows with solved cells, in the fixed order of `sum_rows`.
+template <typename T, typename F>
+double sum_spans(Team& team, const Level<T>& level, const F& row) {
+  const int64_t rows = static_cast<int64_t>(level.active.size());
+  const int64_t chunks =
+      level.active_cells >= kParallelCells ? std::min<int64_t>(rows, 16) : std::min<int64_t>(rows, 1);
+  double partial[16] = {};
+  team.run(chunks, [&](int64_t chunk) {
+    double sum = 0.0;
+    for (int64_t a = rows * chunk / chunks; a < rows * (chunk + 1) / chunks; ++a) {
+      const int64_t q = level.active[a];
+      sum += row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
+    }
+    partial[chunk] = sum;
+  });
+  double total = 0.0;
+  for (int64_t c = 0; c < chunks; ++c) total += partial[c];
+  return total;
+}
+
 // Conjugate gradients on A x = b preconditioned by the V-cycle, from x = 0: the iteration of
 // jaxflip/projection.py's `conjugate_gradient` (the same stopping rule, ||r|| <= tol ||b|| or
 // max_iter iterations), with its vector updates and dot products fused into three passes per
@@ -572,71 +662,81 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
   T* r = ad + cells;
   T* x = x_out->typed_data();
   const T* rhs = b.typed_data();
-  L.r = r;
   Team team;
   if (cells >= kParallelCells) team.start();
+  for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
+  L.r = r;
   const T scale = dim == 2 ? T(1) : T(0.5);
   const int sw = static_cast<int>(sweeps), csw = static_cast<int>(coarse_sweeps);
   const int64_t n1 = L.n[1], n2 = L.n[2];
 
+  // x = 0, r = b and d = 0 everywhere; r keeps b off the spans (A d is 0 there), so that
+  // part of ||r||^2 is a constant.
   const double b_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
     const int64_t cell = (i * n1 + j) * n2;
+    T* __restrict__ dd = d + L.padded_row(i, j);
     for (int64_t k = 0; k < n2; ++k) {
       x[cell + k] = T(0);
       r[cell + k] = rhs[cell + k];
+      dd[k] = T(0);
     }
     return dot_row(rhs + cell, rhs + cell, n2);
+  });
+  const double off_spans = sum_rows(team, L, [&](int64_t i, int64_t j) {
+    const int64_t q = i * n1 + j, cell = q * n2;
+    return dot_row(rhs + cell, rhs + cell, L.lo[q]) +
+           dot_row(rhs + cell + L.hi[q], rhs + cell + L.hi[q], n2 - L.hi[q]);
   });
   const double threshold = tol * tol * b_norm2;
   // z = M^-1 r lands in the fine level's padded iterate; d = z, rz = r . z.
   auto precondition = [&]() {
     v_cycle(team, levels, 0, sw, csw, scale);
-    return sum_rows(team, L, [&](int64_t i, int64_t j) {
+    return sum_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
       const int64_t cell = (i * n1 + j) * n2;
-      return dot_row(r + cell, L.z + L.padded_row(i, j), n2);
+      return dot_row(r + cell + lo, L.z + L.padded_row(i, j) + lo, hi - lo);
     });
   };
   double rz = 0.0, r_norm2 = b_norm2;
   int64_t k = 0;
   if (k < max_iter && r_norm2 > threshold) {
     rz = precondition();
-    for_rows(team, L, [&](int64_t i, int64_t j) {
+    for_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
       const T* __restrict__ z = L.z + L.padded_row(i, j);
       T* __restrict__ dd = d + L.padded_row(i, j);
-      for (int64_t q = 0; q < n2; ++q) dd[q] = z[q];
+      for (int64_t q = lo; q < hi; ++q) dd[q] = z[q];
     });
   }
   while (k < max_iter && r_norm2 > threshold) {
     // A d on the solved cells (0 elsewhere, where d is 0: A is the identity there), d . A d.
-    const double d_ad = sum_rows(team, L, [&](int64_t i, int64_t j) {
+    const double d_ad = sum_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
       const int64_t cell = (i * n1 + j) * n2;
       T* __restrict__ row = ad + cell;
-      apply_row(L, d, i, j, row);
-      for (int64_t q = 0; q < n2; ++q) row[q] = L.diagonal[cell + q] > T(0) ? row[q] : T(0);
-      return dot_row(d + L.padded_row(i, j), row, n2);
+      apply_row(L, d, i, j, lo, hi, row);
+      for (int64_t q = lo; q < hi; ++q) row[q] = L.diagonal[cell + q] > T(0) ? row[q] : T(0);
+      return dot_row(d + L.padded_row(i, j) + lo, row + lo, hi - lo);
     });
     const T alpha = d_ad > 0 ? static_cast<T>(rz / d_ad) : T(0);
-    r_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
+    r_norm2 = off_spans + sum_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
       const int64_t cell = (i * n1 + j) * n2;
       const T* __restrict__ dd = d + L.padded_row(i, j);
       T* __restrict__ xx = x + cell;
       T* __restrict__ rr = r + cell;
       const T* __restrict__ aa = ad + cell;
-      for (int64_t q = 0; q < n2; ++q) {
+      for (int64_t q = lo; q < hi; ++q) {
         xx[q] += alpha * dd[q];
         rr[q] -= alpha * aa[q];
       }
-      return dot_row(rr, rr, n2);  // the row is still in cache
+      return dot_row(rr + lo, rr + lo, hi - lo);  // the row is still in cache
     });
     ++k;
     if (k >= max_iter || r_norm2 <= threshold) break;  // x is final: skip the next direction
     const double rz_new = precondition();
     const T beta = rz > 0 ? static_cast<T>(rz_new / rz) : T(0);
     rz = rz_new;
-    for_rows(team, L, [&](int64_t i, int64_t j) {
+    for_spans(team, L, [&](int64_t i, int64_t j, int64_t lo, int64_t hi) {
       const T* __restrict__ z = L.z + L.padded_row(i, j);
       T* __restrict__ dd = d + L.padded_row(i, j);
-      for (int64_t q = 0; q < n2; ++q) dd[q] = z[q] + beta * dd[q];
+      for (int64_t q = lo; q < hi; ++q) dd[q] = z[q] + beta * dd[q];
     });
   }
   iterations_out->typed_data()[0] = static_cast<int32_t>(k);
