@@ -30,7 +30,9 @@ preconditioner, and the adjoint solve of `lax.custom_linear_solve` uses it uncha
 With `Config.multigrid_kernel == "native"` (the default) the hierarchy is still built here,
 but the whole preconditioned CG runs in one compiled call (`jaxflip.native.mgpcg`, see
 `native_solve`): the same cycle down to the coarsest level (no tabulated bottom: in C++
-the tiny levels cost next to nothing), the same iterates up to float rounding.
+the tiny levels cost next to nothing), the same iterates up to float rounding. Unlike the
+XLA cycle, which computes every cell of every level, the kernel only visits each row's span
+of solved cells.
 """
 
 from __future__ import annotations
