@@ -180,12 +180,19 @@ void for_rows(Team& team, const Level<T>& level, const F& row) {
   });
 }
 
+// How many chunks the passes over a level's spans take: 16 (or one per row) for two threads
+// once the spans hold enough cells, else one (none without solved cells).
+template <typename T>
+int64_t span_chunks(const Level<T>& level) {
+  const int64_t rows = static_cast<int64_t>(level.active.size());
+  return std::min<int64_t>(rows, level.active_cells >= kParallelCells ? 16 : 1);
+}
+
 // Calls row(i, j, lo, hi) for the rows with solved cells, [lo, hi) their span, in chunks.
 template <typename T, typename F>
 void for_spans(Team& team, const Level<T>& level, const F& row) {
   const int64_t rows = static_cast<int64_t>(level.active.size());
-  const int64_t chunks =
-      level.active_cells >= kParallelCells ? std::min<int64_t>(rows, 16) : std::min<int64_t>(rows, 1);
+  const int64_t chunks = span_chunks(level);
   team.run(chunks, [&](int64_t chunk) {
     for (int64_t a = rows * chunk / chunks; a < rows * (chunk + 1) / chunks; ++a) {
       const int64_t q = level.active[a];
@@ -315,7 +322,8 @@ void restrict_residual(Team& team, const Level<T>& fine, Level<T>& coarse, T sca
     // coarse cells [lo, hi) read rows[2 lo .. 2 hi + 2), which hold fine cells 2 lo - 1 ..
     // 2 hi (those inside the row).
     T rows[kMaxRow + 4];
-    const int64_t k_lo = std::max<int64_t>(2 * lo - 1, 0), k_hi = std::min<int64_t>(2 * hi + 1, f2);
+    const int64_t k_lo = std::max<int64_t>(2 * lo - 1, 0);
+    const int64_t k_hi = std::min<int64_t>(2 * hi + 1, f2);
     for (int64_t k = 2 * lo; k < 2 * hi + 2; ++k) rows[k] = T(0);
     const Taps<T>& a = taps[0][I];
     const Taps<T>& b = taps[1][J];
@@ -612,8 +620,7 @@ double sum_rows(Team& team, const Level<T>& level, const F& row) {
 template <typename T, typename F>
 double sum_spans(Team& team, const Level<T>& level, const F& row) {
   const int64_t rows = static_cast<int64_t>(level.active.size());
-  const int64_t chunks =
-      level.active_cells >= kParallelCells ? std::min<int64_t>(rows, 16) : std::min<int64_t>(rows, 1);
+  const int64_t chunks = span_chunks(level);
   double partial[16] = {};
   team.run(chunks, [&](int64_t chunk) {
     double sum = 0.0;
