@@ -23,6 +23,7 @@
 #include <cstdint>
 #include <system_error>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -168,37 +169,71 @@ inline T inverse_diagonal(T omega, T d) {
   return d > T(0) ? omega / safe : T(0);
 }
 
-// Splits a level's rows into chunks for the team (one chunk for small levels).
-template <typename T, typename F>
-void for_rows(Team& team, const Level<T>& level, const F& row) {
-  const int64_t rows = level.rows();
-  const int64_t chunks = level.cells() >= kParallelCells ? std::min<int64_t>(rows, 16) : 1;
+// At most this many chunks per pass (two threads claim them).
+constexpr int64_t kMaxChunks = 16;
+
+// Sums f(item) over items [0, count), split into `chunks` (<= kMaxChunks) contiguous ranges
+// for the team; the ranges' sums are added in a fixed order, so the result does not depend
+// on which thread took which range. f may return void (then this is a plain loop).
+template <typename F>
+double sum_chunks(Team& team, int64_t count, int64_t chunks, const F& f) {
+  double partial[kMaxChunks] = {};
   team.run(chunks, [&](int64_t chunk) {
-    const int64_t begin = rows * chunk / chunks;
-    const int64_t end = rows * (chunk + 1) / chunks;
-    for (int64_t q = begin; q < end; ++q) row(q / level.n[1], q % level.n[1]);
+    double sum = 0.0;
+    for (int64_t item = count * chunk / chunks; item < count * (chunk + 1) / chunks; ++item) {
+      if constexpr (std::is_void_v<decltype(f(item))>) {
+        f(item);
+      } else {
+        sum += f(item);
+      }
+    }
+    partial[chunk] = sum;
   });
+  double total = 0.0;
+  for (int64_t c = 0; c < chunks; ++c) total += partial[c];
+  return total;
 }
 
-// How many chunks the passes over a level's spans take: 16 (or one per row) for two threads
-// once the spans hold enough cells, else one (none without solved cells).
+// Chunks of a level's rows: kMaxChunks for large levels, else one.
+template <typename T>
+int64_t row_chunks(const Level<T>& level) {
+  return level.cells() >= kParallelCells ? std::min<int64_t>(level.rows(), kMaxChunks) : 1;
+}
+
+// Chunks of a level's rows with solved cells: kMaxChunks once their spans hold enough
+// cells, else one (none without solved cells).
 template <typename T>
 int64_t span_chunks(const Level<T>& level) {
   const int64_t rows = static_cast<int64_t>(level.active.size());
-  return std::min<int64_t>(rows, level.active_cells >= kParallelCells ? 16 : 1);
+  return std::min<int64_t>(rows, level.active_cells >= kParallelCells ? kMaxChunks : 1);
 }
 
-// Calls row(i, j, lo, hi) for the rows with solved cells, [lo, hi) their span, in chunks.
+// row(i, j) over every row of a level, summed where it returns a value.
+template <typename T, typename F>
+double sum_rows(Team& team, const Level<T>& level, const F& row) {
+  return sum_chunks(team, level.rows(), row_chunks(level),
+                    [&](int64_t q) { return row(q / level.n[1], q % level.n[1]); });
+}
+
+// row(i, j, lo, hi) over the rows with solved cells, [lo, hi) their span, summed where it
+// returns a value.
+template <typename T, typename F>
+double sum_spans(Team& team, const Level<T>& level, const F& row) {
+  return sum_chunks(team, static_cast<int64_t>(level.active.size()), span_chunks(level),
+                    [&](int64_t a) {
+                      const int64_t q = level.active[a];
+                      return row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
+                    });
+}
+
+template <typename T, typename F>
+void for_rows(Team& team, const Level<T>& level, const F& row) {
+  sum_rows(team, level, row);
+}
+
 template <typename T, typename F>
 void for_spans(Team& team, const Level<T>& level, const F& row) {
-  const int64_t rows = static_cast<int64_t>(level.active.size());
-  const int64_t chunks = span_chunks(level);
-  team.run(chunks, [&](int64_t chunk) {
-    for (int64_t a = rows * chunk / chunks; a < rows * (chunk + 1) / chunks; ++a) {
-      const int64_t q = level.active[a];
-      row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
-    }
-  });
+  sum_spans(team, level, row);
 }
 
 // (A z) along row (i, j) into out[lo .. hi): diagonal * z - sum over faces of c_f z_nb.
@@ -595,44 +630,6 @@ inline double dot_row(const T* __restrict__ a, const T* __restrict__ b, int64_t 
   double sum = 0.0;
   for (int q = 0; q < kLanes; ++q) sum += lane[q];
   return sum;
-}
-
-// Sums f(i, j) over a level's rows, chunk by chunk in a fixed order, so the result does not
-// depend on which thread took which chunk.
-template <typename T, typename F>
-double sum_rows(Team& team, const Level<T>& level, const F& row) {
-  const int64_t rows = level.rows();
-  const int64_t chunks = level.cells() >= kParallelCells ? std::min<int64_t>(rows, 16) : 1;
-  double partial[16] = {};
-  team.run(chunks, [&](int64_t chunk) {
-    double sum = 0.0;
-    for (int64_t q = rows * chunk / chunks; q < rows * (chunk + 1) / chunks; ++q) {
-      sum += row(q / level.n[1], q % level.n[1]);
-    }
-    partial[chunk] = sum;
-  });
-  double total = 0.0;
-  for (int64_t c = 0; c < chunks; ++c) total += partial[c];
-  return total;
-}
-
-// Sums f(i, j, lo, hi) over the rows with solved cells, in the fixed order of `sum_rows`.
-template <typename T, typename F>
-double sum_spans(Team& team, const Level<T>& level, const F& row) {
-  const int64_t rows = static_cast<int64_t>(level.active.size());
-  const int64_t chunks = span_chunks(level);
-  double partial[16] = {};
-  team.run(chunks, [&](int64_t chunk) {
-    double sum = 0.0;
-    for (int64_t a = rows * chunk / chunks; a < rows * (chunk + 1) / chunks; ++a) {
-      const int64_t q = level.active[a];
-      sum += row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
-    }
-    partial[chunk] = sum;
-  });
-  double total = 0.0;
-  for (int64_t c = 0; c < chunks; ++c) total += partial[c];
-  return total;
 }
 
 // Conjugate gradients on A x = b preconditioned by the V-cycle, from x = 0: the iteration of
