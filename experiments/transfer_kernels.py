@@ -6,10 +6,10 @@
 Two tables, both with `Config.transfer_kernels` "xla" and "native" timed alternately in one
 process, so both see the same machine load:
 
-- the operations alone on a warmed-up dam-break state: the P2G splat of one velocity
-  component per axis (2 channels: momentum and weight) and the interpolation of a 1- and a
-  2-channel face field per axis (G2P and the RK2 sample), median and minimum of
-  `--rounds` calls;
+- the operations alone on a warmed-up dam-break state, as the step calls them: the P2G
+  splat onto all d face lattices (2 channels each: momentum and weight), and the
+  interpolation of d face fields of 1 and of 2 channels (the RK2 sample and G2P), median
+  and minimum of `--rounds` calls (with "xla", one scatter or gather per axis);
 - the whole jitted step, median of `--rounds` steps each.
 
 Writes experiments/results/transfer_kernels.md.
@@ -42,22 +42,19 @@ def operations(scene, kernels: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxflip import grid, native
+    from jaxflip import native
 
     config = scene.config.replace(transfer_kernels=kernels)
     x, v, alive = scene.state.x, scene.state.v, scene.state.alive
-    lattices = [
-        (grid.face_shape(config.shape, a), grid.face_offset(config.dim, a))
-        for a in range(config.dim)
-    ]
+    lattices = native.face_lattices(config)
     mass = alive.astype(x.dtype)
 
     def splat(x, v):
-        values = [jnp.stack([mass * v[:, a], mass], axis=1) for a in range(config.dim)]
-        return [native.splat(x, values[a], config, *lattices[a]) for a in range(config.dim)]
+        values = jnp.stack([mass[:, None] * v, jnp.broadcast_to(mass[:, None], v.shape)], 2)
+        return native.splat_faces(x, values, config)
 
     def interpolate(x, fields):
-        return [native.interpolate(x, f, config, *lat) for f, lat in zip(fields, lattices)]
+        return native.interpolate_faces(x, fields, config)
 
     one = [jnp.linspace(0.0, 1.0, math.prod(shape)) for shape, _ in lattices]
     two = [jnp.stack([f, 1.0 - f], axis=1) for f in one]

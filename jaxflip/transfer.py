@@ -46,13 +46,16 @@ def p2g(
     """
     with jax.named_scope("p2g"):
         mass = alive.astype(x.dtype)
+        if affine is None:
+            # All d face lattices in one pass over the particles: per axis a, the momentum
+            # mass * v_a and the weight mass.
+            values = jnp.stack([mass[:, None] * v, jnp.broadcast_to(mass[:, None], v.shape)], 2)
+            splats = native.splat_faces(x, values, config)
         u, valid = [], []
         for axis in range(config.dim):
             lattice = grid.face_shape(config.shape, axis)
             if affine is None:
-                values = jnp.stack([mass * v[:, axis], mass], axis=1)
-                offset = grid.face_offset(config.dim, axis)
-                splat = native.splat(x, values, config, lattice, offset)
+                splat = splats[axis]
             else:
                 stencil = grid.face_stencil(x, config, axis)
                 contributions = tuple(
@@ -79,11 +82,7 @@ def p2g(
 
 def sample_velocity(u: MACVelocity, x: jnp.ndarray, config: Config) -> jnp.ndarray:
     """[N, d] velocity of the MAC field `u` interpolated at positions `x` [m]."""
-    components = []
-    for axis in range(config.dim):
-        lattice, offset = grid.face_shape(config.shape, axis), grid.face_offset(config.dim, axis)
-        components.append(native.interpolate(x, u[axis].reshape(-1), config, lattice, offset))
-    return jnp.stack(components, axis=1)
+    return native.interpolate_faces(x, [component.reshape(-1) for component in u], config)
 
 
 def g2p(
@@ -107,25 +106,23 @@ def g2p(
       u_pic: [N, d] the projected grid velocity at the particles, u_new(x_p).
     """
     with jax.named_scope("g2p"):
-        pic, change = [], []
-        for axis in range(config.dim):
-            if config.transfer_kernels == "native":
-                # One pass over the points per axis: the new velocity and its change as the
-                # two channels of one field (for XLA's gather two 1D fields measured faster).
-                field = jnp.stack(
-                    [u_new[axis].reshape(-1), (u_new[axis] - u_old[axis]).reshape(-1)], axis=1
-                )
-                lattice = grid.face_shape(config.shape, axis)
-                offset = grid.face_offset(config.dim, axis)
-                sampled = native.interpolate(x, field, config, lattice, offset)
-                pic.append(sampled[:, 0])
-                change.append(sampled[:, 1])
-            else:
+        if config.transfer_kernels == "native":
+            # One pass over the points for all axes: the new velocity and its change as the
+            # two channels of each face field (for XLA's gather two 1D fields measured faster).
+            fields = [
+                jnp.stack([new.reshape(-1), (new - old).reshape(-1)], axis=1)
+                for new, old in zip(u_new, u_old, strict=True)
+            ]
+            sampled = native.interpolate_faces(x, fields, config)
+            u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
+        else:
+            pic, change = [], []
+            for axis in range(config.dim):
                 stencil = grid.face_stencil(x, config, axis)
                 pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
                 change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
-        u_pic = jnp.stack(pic, axis=1)
-        v_flip = v + jnp.stack(change, axis=1)
+            u_pic = jnp.stack(pic, axis=1)
+            v_flip = v + jnp.stack(change, axis=1)
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
         return jnp.where(alive[:, None], v_new, v), u_pic
 

@@ -53,6 +53,64 @@ def test_the_native_kernels_compute_what_xla_computes(kind, dim, dtype, channels
             np.testing.assert_allclose(ours, xla, rtol=0, atol=tolerance * scale)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("channels", [1, 2, 4])
+def test_the_face_kernels_are_the_per_axis_kernels_in_one_pass(dim, dtype, channels, rng):
+    """splat_faces and interpolate_faces compute, bit for bit, what the one-lattice kernels
+    compute axis by axis (the same products summed in the same order), and so XLA's sums."""
+    config = _config(dim)
+    tolerance = 1e-5 if dtype == jnp.float32 else 1e-12
+    lattices = native.face_lattices(config)
+    splat_faces = jax.jit(native.splat_faces, static_argnums=2)
+    interpolate_faces = jax.jit(native.interpolate_faces, static_argnums=2)
+    for n in (500, 70_000):  # one thread, two threads
+        x = _points(config, rng, n, dtype)
+        values = jnp.asarray(rng.normal(size=(n, dim, channels)), dtype)
+        fields = [
+            jnp.asarray(rng.normal(size=(int(np.prod(shape)), channels)), dtype)
+            for shape, _ in lattices
+        ]
+        splats = splat_faces(x, values, config)
+        sampled = interpolate_faces(x, fields, config)
+        assert sampled.shape == (n, channels, dim) and sampled.dtype == dtype
+        for a, lattice in enumerate(lattices):
+            one_splat = native.splat(x, values[:, a], config, *lattice)
+            one_sample = native.interpolate(x, fields[a], config, *lattice)
+            np.testing.assert_array_equal(splats[a], one_splat)
+            np.testing.assert_array_equal(sampled[:, :, a], one_sample)
+            for ours, kind, data in (
+                (splats[a], "splat", values[:, a]),
+                (sampled[:, :, a], "gather", fields[a]),
+            ):
+                xla = native.reference(kind, x, data, config, *lattice)
+                scale = float(jnp.max(jnp.abs(xla)))
+                np.testing.assert_allclose(ours, xla, rtol=0, atol=tolerance * scale)
+
+
+def test_a_splat_after_a_splat_elsewhere_starts_from_zero(rng):
+    """The second thread's buffers persist between calls: what one call added there must not
+    reach the next, here a call whose points all sit elsewhere in the lattice."""
+    config = _config(3)
+    splat_faces = jax.jit(native.splat_faces, static_argnums=2)
+    size = np.asarray(config.domain_size)
+    everywhere = jnp.asarray(rng.uniform(0, 1, size=(70_000, 3)) * size)
+    corner = jnp.asarray(rng.uniform(0, 0.3, size=(70_000, 3)) * size)
+    values = jnp.asarray(rng.normal(size=(70_000, 3, 2)))
+    for x in (everywhere, corner, everywhere):
+        for a, lattice in enumerate(native.face_lattices(config)):
+            xla = native.reference("splat", x, values[:, a], config, *lattice)
+            np.testing.assert_allclose(splat_faces(x, values, config)[a], xla, rtol=0, atol=1e-12)
+
+
+def test_lattices_placed_three_ways_along_an_axis_are_refused(rng):
+    config = _config(2)
+    x = jnp.asarray(rng.uniform(0, 1, size=(50, 2)))
+    lattices = tuple(((9, 9), (offset, 0.5)) for offset in (0.0, 0.25, 0.5))
+    with pytest.raises(Exception, match="at most two placements along an axis"):
+        jax.block_until_ready(native._native("splat", x, jnp.ones((50, 3, 1)), config, lattices))
+
+
 def test_a_nan_position_keeps_every_write_in_bounds(rng):
     config = _config(3)
     x = np.array(_points(config, rng, 100, jnp.float64))
@@ -64,9 +122,15 @@ def test_a_nan_position_keeps_every_write_in_bounds(rng):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_native_transfer_derivatives_are_the_xla_derivatives(dim, rng):
+def test_native_transfer_derivatives_are_the_xla_derivatives(dim):
     """P2G, then G2P and the RK2 advection sample through the result: value, reverse and
     forward derivatives with either kernel, and central differences."""
+    # Its own generator, so that the draws do not depend on which tests ran before: the
+    # central difference checks the derivative only where no particle (or RK2 midpoint)
+    # crosses a node plane, a kink of the hat kernel, within +-h. With h = 1e-6 these draws
+    # straddle one in 3D (1.3e-6 off, the XLA path's difference too), and another order of
+    # the session's draws did (3e-4 off); h = 1e-7 keeps the rounding error at ~1e-9.
+    rng = np.random.default_rng(0)
     native_config, xla_config = _config(dim), _config(dim, "xla")
     size = np.asarray(native_config.domain_size)
     x = jnp.asarray(rng.uniform(0.05, 0.95, size=(300, dim)) * size)
@@ -102,7 +166,7 @@ def test_native_transfer_derivatives_are_the_xla_derivatives(dim, rng):
     _, forward_xla = jax.jvp(xla_loss, args, tangents)
     np.testing.assert_allclose(forward, forward_xla, rtol=1e-10)
     # And the derivative is a derivative: central differences along the tangent.
-    h = 1e-6
+    h = 1e-7
     plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
     minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
     np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
@@ -118,6 +182,20 @@ def test_the_native_splat_vmaps(rng):
     for b in range(3):
         one = native.reference("splat", x[b], values[b], config, lattice, offset)
         np.testing.assert_allclose(batched[b], one, rtol=1e-12, atol=1e-14)
+    # The face kernels, with several results or several fields, too.
+    faces = jnp.stack([values, -values], axis=2)  # [3, 200, d, 2]
+    splats = jax.vmap(lambda x, v: native.splat_faces(x, v, config))(x, faces)
+    fields = [
+        jnp.asarray(rng.normal(size=(3, int(np.prod(s)), 2)))
+        for s, _ in native.face_lattices(config)
+    ]
+    sampled = jax.vmap(lambda x, f: native.interpolate_faces(x, f, config))(x, fields)
+    for b in range(3):
+        for a, lattice in enumerate(native.face_lattices(config)):
+            one = native.reference("splat", x[b], faces[b][:, a], config, *lattice)
+            np.testing.assert_allclose(splats[a][b], one, rtol=1e-12, atol=1e-14)
+            one = native.reference("gather", x[b], fields[a][b], config, *lattice)
+            np.testing.assert_allclose(sampled[b][:, :, a], one, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -16,9 +16,12 @@ How they are used:
 
 - `splat(x, values, config, lattice_shape, offset)` is `grid.scatter(values,
   grid.hat_stencil(x, ...))` and `interpolate(x, field, ...)` is `grid.gather(field, ...)`.
-  With `Config.transfer_kernels == "native"`, float32 or float64 and 1-4 channels they call
-  the kernel on the CPU (`lax.platform_dependent`: any other platform lowers the XLA
-  expression); otherwise the XLA expression. Derivatives never go through the kernel: a
+  `splat_faces` and `interpolate_faces` do the same for the d face lattices of the MAC grid
+  in one pass over the points, which P2G, G2P and the RK2 sample use: the same sums, bit
+  for bit, as d one-lattice calls, for a third of the passes over x and of the stencil
+  arithmetic. With `Config.transfer_kernels == "native"`, float32 or float64 and 1-4
+  channels they call the kernel on the CPU (`lax.platform_dependent`: any other platform
+  lowers the XLA expression); otherwise the XLA expression. Derivatives never go through the kernel: a
   `custom_jvp` takes the tangent of the XLA expression, so forward mode, reverse mode and
   the finite-difference tests see exactly the XLA derivative.
 - `mgpcg(b, levels, ...)` is the `solve` of the pressure's `lax.custom_linear_solve` with
@@ -209,7 +212,12 @@ def splat(x, values, config: Config, lattice_shape, offset) -> jnp.ndarray:
 
     Returns: [M, C] (or [M]), M = prod(lattice_shape): sum_p w_pk values_p per node k.
     """
-    return _dispatch("splat", x, values, config, lattice_shape, offset)
+    if values.ndim == 1:  # one channel: XLA's expression stays the 1D scatter
+        if config.transfer_kernels != "native":
+            return reference("splat", x, values, config, lattice_shape, offset)
+        return splat(x, values[:, None], config, lattice_shape, offset)[:, 0]
+    lattices = ((tuple(lattice_shape), tuple(offset)),)
+    return _dispatch("splat", x, values[:, None, :], config, lattices)[0]
 
 
 def interpolate(x, field, config: Config, lattice_shape, offset) -> jnp.ndarray:
@@ -222,60 +230,130 @@ def interpolate(x, field, config: Config, lattice_shape, offset) -> jnp.ndarray:
 
     Returns: [N, C] (or [N]): sum_k w_pk field_k per point p.
     """
-    return _dispatch("gather", x, field, config, lattice_shape, offset)
-
-
-def _dispatch(kind, x, data, config, lattice_shape, offset):
-    if data.ndim == 1:  # one channel: XLA's expression stays the 1D scatter or gather
+    if field.ndim == 1:  # one channel: XLA's expression stays the 1D gather
         if config.transfer_kernels != "native":
-            return reference(kind, x, data, config, lattice_shape, offset)
-        return _dispatch(kind, x, data[:, None], config, lattice_shape, offset)[:, 0]
+            return reference("gather", x, field, config, lattice_shape, offset)
+        return interpolate(x, field[:, None], config, lattice_shape, offset)[:, 0]
+    lattices = ((tuple(lattice_shape), tuple(offset)),)
+    return _dispatch("gather", x, (field,), config, lattices)[:, :, 0]
+
+
+def face_lattices(config: Config) -> tuple[tuple[tuple[int, ...], tuple[float, ...]], ...]:
+    """(nodes per axis, offset in cells) of the d face lattices of the MAC grid, by axis."""
+    return tuple(
+        (grid.face_shape(config.shape, a), grid.face_offset(config.dim, a))
+        for a in range(config.dim)
+    )
+
+
+def splat_faces(x, values, config: Config) -> tuple[jnp.ndarray, ...]:
+    """`splat` onto each of the d MAC face lattices in one pass over the points.
+
+    Args:
+      x: [N, d] positions [m].
+      values: [N, d, C] per-point quantities, values[:, a] for the axis-a faces.
+
+    Returns: d arrays [M_a, C], M_a the axis-a face count (`grid.face_shape`): for each a,
+    exactly `splat(x, values[:, a], config, *face_lattices(config)[a])`.
+    """
+    return _dispatch("splat", x, values, config, face_lattices(config))
+
+
+def interpolate_faces(x, fields, config: Config) -> jnp.ndarray:
+    """`interpolate` of the d MAC face fields at the same points in one pass over them.
+
+    Args:
+      x: [N, d] positions [m].
+      fields: d arrays [M_a, C] (one C; or all [M_a]), the axis-a face field with its faces
+        flattened.
+
+    Returns: [N, C, d] (or [N, d]); [:, j, a] is exactly `interpolate(x, fields[a], config,
+    *face_lattices(config)[a])[:, j]`, so [:, 0, :] of a velocity field is a velocity [N, d].
+    """
+    lattices = face_lattices(config)
+    if all(f.ndim == 1 for f in fields):  # one channel: XLA's expression stays the 1D gather
+        if config.transfer_kernels != "native":
+            return _reference_many("gather", x, tuple(fields), config, lattices)
+        return interpolate_faces(x, [f[:, None] for f in fields], config)[:, 0, :]
+    return _dispatch("gather", x, tuple(fields), config, lattices)
+
+
+def _reference_many(kind, x, data, config, lattices):
+    """The XLA expression of `_native`, lattice by lattice."""
+    if kind == "splat":
+        return tuple(
+            reference("splat", x, data[:, l], config, *lattice)
+            for l, lattice in enumerate(lattices)
+        )
+    return jnp.stack(
+        [
+            reference("gather", x, f, config, *lattice)
+            for f, lattice in zip(data, lattices, strict=True)
+        ],
+        axis=-1,
+    )
+
+
+def _dispatch(kind, x, data, config, lattices):
+    """`_native` where the kernel takes the call, else the XLA expression.
+
+    data: splat values [N, L, C]; or, for a gather, the L fields [M_l, C]."""
+    channels = {a.shape[-1] for a in (data if kind == "gather" else (data,))}
+    dtypes = {a.dtype for a in (data if kind == "gather" else (data,))}
     usable = (
         config.transfer_kernels == "native"
-        and data.ndim == 2
-        and 1 <= data.shape[1] <= MAX_CHANNELS
-        and x.dtype == data.dtype
+        and len(channels) == 1
+        and 1 <= channels.pop() <= MAX_CHANNELS
+        and dtypes == {x.dtype}
         and x.dtype in TARGETS
     )
     if not usable:
-        return reference(kind, x, data, config, lattice_shape, offset)
+        return _reference_many(kind, x, data, config, lattices)
     reason = _registered()
     if reason is not None:
         _warn_unavailable(reason)
-        return reference(kind, x, data, config, lattice_shape, offset)
-    return _native(kind, x, data, config, tuple(lattice_shape), tuple(offset))
+        return _reference_many(kind, x, data, config, lattices)
+    return _native(kind, x, data, config, lattices)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3, 4, 5))
-def _native(kind, x, data, config, lattice_shape, offset):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3, 4))
+def _native(kind, x, data, config, lattices):
+    """The kernel over L lattices ((shape, offset) pairs): a splat of values [N, L, C] to L
+    arrays [M_l, C], or a gather of L fields [M_l, C] to [N, C, L]."""
+    attributes = dict(
+        shape=np.asarray([n for shape, _ in lattices for n in shape], np.int64),
+        origin=np.asarray(config.origin, np.float64),
+        offset=np.asarray([o for _, offset in lattices for o in offset], np.float64),
+        dx=float(config.dx),
+    )
+    target = TARGETS[np.dtype(x.dtype)][kind]
+
     def kernel(x, data):
-        rows = math.prod(lattice_shape) if kind == "splat" else x.shape[0]
-        result = jax.ShapeDtypeStruct((rows, data.shape[1]), x.dtype)
-        target = TARGETS[np.dtype(x.dtype)][kind]
+        if kind == "splat":
+            channels = data.shape[-1]
+            results = tuple(
+                jax.ShapeDtypeStruct((math.prod(shape), channels), x.dtype) for shape, _ in lattices
+            )
+            call = jax.ffi.ffi_call(target, results, vmap_method="sequential")
+            return tuple(call(x, data, **attributes))
+        result = jax.ShapeDtypeStruct((x.shape[0], data[0].shape[1], len(lattices)), x.dtype)
         call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
-        return call(
-            x,
-            data,
-            shape=np.asarray(lattice_shape, np.int64),
-            origin=np.asarray(config.origin, np.float64),
-            offset=np.asarray(offset, np.float64),
-            dx=float(config.dx),
-        )
+        return call(x, *data, **attributes)
 
     def xla(x, data):
-        return reference(kind, x, data, config, lattice_shape, offset)
+        return _reference_many(kind, x, data, config, lattices)
 
     # The kernel is registered for the CPU only; elsewhere the XLA expression is lowered.
     return jax.lax.platform_dependent(x, data, cpu=kernel, default=xla)
 
 
 @_native.defjvp
-def _native_jvp(kind, config, lattice_shape, offset, primals, tangents):
+def _native_jvp(kind, config, lattices, primals, tangents):
     # The value from the kernel, the tangent from the XLA expression (whose own value is
     # then unused and removed by XLA's dead-code elimination under jit).
-    value = _native(kind, *primals, config, lattice_shape, offset)
+    value = _native(kind, *primals, config, lattices)
     _, tangent = jax.jvp(
-        lambda x, d: reference(kind, x, d, config, lattice_shape, offset), primals, tangents
+        lambda x, d: _reference_many(kind, x, d, config, lattices), primals, tangents
     )
     return value, tangent
 

@@ -1,18 +1,22 @@
-// Hat-kernel (bi/trilinear) splat of per-point values onto a lattice, and interpolation of a
-// lattice field at points: XLA FFI custom calls for the CPU. They compute what
+// Hat-kernel (bi/trilinear) splat of per-point values onto lattices, and interpolation of
+// lattice fields at points: XLA FFI custom calls for the CPU. They compute what
 // jaxflip/grid.py's `hat_stencil` followed by `scatter` or `gather` computes, in one pass
 // over the points (on two threads for large inputs), without the 2^d index and weight
-// arrays that XLA materialises for its 2^d scatter-add and gather loops.
+// arrays that XLA materialises for its 2^d scatter-add and gather loops. One call serves one
+// lattice, or the d face lattices of the MAC grid together (one division per axis, each
+// lattice coordinate once per placement, one pass over x for all velocity components).
 //
 // Lattice coordinates follow grid.py, in the points' precision T:
 //   s_k = clip((x_k - origin_k) / dx - offset_k, 0, n_k - 1),
 //   b_k = min(floor(s_k), n_k - 2),  f_k = s_k - b_k,
 // and corner c (bit k set: the upper node along k) has weight prod_k (c_k ? f_k : 1 - f_k).
-// Only values are computed here; jaxflip/native.py gives the call the derivative of the
-// pure-JAX reference.
+// Each node or point sums its terms in the order the one-lattice call does, so the MAC call
+// equals d one-lattice calls bit for bit. Only values are computed here; jaxflip/native
+// gives the call the derivative of the pure-JAX reference.
 #include <cstdint>
 #include <system_error>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -27,48 +31,27 @@ struct Lattice {
   int64_t nodes;
 };
 
-// The stencil of one point: 2^d node indices and weights.
-template <typename T, int D>
-struct Stencil {
-  int64_t index[1 << D];
-  T weight[1 << D];
+// Up to 3 lattices sampled at the same points: one (`splat`, `interpolate`) or the d face
+// lattices of a MAC grid (`splat_faces`, `interpolate_faces`). Along each axis the lattices
+// of one call take at most two placements (offset, node count): face lattice a is offset by
+// 0 along axis a, with one node more, and by 1/2 along the others (grid.face_offset). A
+// point's lattice coordinate along an axis is computed once per placement, not once per
+// lattice, and the division t = (x - origin) / dx once per axis.
+template <typename T>
+struct Lattices {
+  int count;
+  int placements;        // 1 where every axis has one placement, else 2
+  Lattice lat[3];
+  int placement[3][3];   // [lattice][axis]: which of the axis' two placements
+  T offset[3][2];        // [axis][placement], in cells
+  int64_t n[3][2];       // [axis][placement]: nodes along the axis
+  int64_t shift[3][8];   // [lattice][corner]: the corner's index relative to corner 0
 };
 
-template <typename T, int D>
-inline void point_stencil(const T* x, const T* origin, T dx, const T* offset,
-                          const Lattice& lat, Stencil<T, D>* st) {
-  int64_t base = 0;
-  T f[D];
-  for (int k = 0; k < D; ++k) {
-    T s = (x[k] - origin[k]) / dx - offset[k];
-    const T top = static_cast<T>(lat.n[k] - 1);
-    // Written so that NaN lands on 0 (both comparisons false): every index stays in bounds.
-    s = s > T(0) ? s : T(0);
-    s = s < top ? s : top;
-    // s >= 0, so truncation is floor (std::floor is a libm call without SSE4.1).
-    int64_t b = static_cast<int64_t>(s);
-    b = b < lat.n[k] - 2 ? b : lat.n[k] - 2;
-    f[k] = s - static_cast<T>(b);
-    base += b * lat.stride[k];
-  }
-  for (int c = 0; c < (1 << D); ++c) {
-    int64_t index = base;
-    T w = T(1);
-    for (int k = 0; k < D; ++k) {
-      const bool upper = (c >> (D - 1 - k)) & 1;  // itertools.product order: axis 0 slowest
-      index += upper ? lat.stride[k] : 0;
-      const T factor = upper ? f[k] : T(1) - f[k];
-      w = k == 0 ? factor : w * factor;
-    }
-    st->index[c] = index;
-    st->weight[c] = w;
-  }
-}
-
-// The same stencils for up to kBlock consecutive points, corner-major, computed in
-// branch-free loops over the points that the compiler vectorises. The splat, whose cost is
-// mostly this arithmetic, measured ~20 % faster with it (3D 64^3); the gather, whose loads
-// overlap the arithmetic of the next point, ~40 % slower, so it keeps `point_stencil`.
+// Stencils are computed for blocks of up to kBlock consecutive points, corner-major, in
+// branch-free loops over the points that the compiler vectorises; the splat or gather then
+// walks the block's corners. For the MAC gather at 3D 64^3 this measured about twice as
+// fast as one point's stencil at a time (experiments/results/performance.md, row 24).
 constexpr int kBlock = 64;
 
 template <typename T, int D>
@@ -77,38 +60,62 @@ struct Block {
   T weight[1 << D][kBlock];
 };
 
+// Per axis and placement, each point's lower node b = min(floor(s), n - 2) and fraction
+// f = s - b of s = clip(t - offset, 0, n - 1), t = (x - origin) / dx.
 template <typename T, int D>
-inline void block_stencil(const T* __restrict x, int count, const T* origin, T dx,
-                          const T* offset, const Lattice& lat, Block<T, D>* __restrict st) {
-  T f[D][kBlock];
+struct BlockAxes {
+  int64_t lower[D][2][kBlock];
+  T fraction[D][2][kBlock];
+};
+
+template <typename T, int D>
+inline void block_axes(const T* __restrict x, int count, const T* origin, T dx,
+                       const Lattices<T>& lats, BlockAxes<T, D>* __restrict a) {
+  for (int k = 0; k < D; ++k) {
+    T t[kBlock];
+    for (int p = 0; p < count; ++p) t[p] = (x[p * D + k] - origin[k]) / dx;
+    for (int v = 0; v < lats.placements; ++v) {
+      const T offset = lats.offset[k][v];
+      const T top = static_cast<T>(lats.n[k][v] - 1);
+      const int64_t top_lower = lats.n[k][v] - 2;
+      for (int p = 0; p < count; ++p) {
+        T s = t[p] - offset;
+        // Written so that NaN lands on 0 (both comparisons false): every index stays in
+        // bounds.
+        s = s > T(0) ? s : T(0);
+        s = s < top ? s : top;
+        // s >= 0, so truncation is floor (std::floor is a libm call without SSE4.1).
+        int64_t lower = static_cast<int64_t>(s);
+        lower = lower < top_lower ? lower : top_lower;
+        a->fraction[k][v][p] = s - static_cast<T>(lower);
+        a->lower[k][v][p] = lower;
+      }
+    }
+  }
+}
+
+// Lattice l's stencils for the block: corner c has bit D-1-k set for the upper node along
+// axis k (itertools.product order: axis 0 slowest) and weight prod_k over the axes in order
+// of (upper ? f : 1 - f), as grid.hat_stencil computes them.
+template <typename T, int D>
+inline void block_corners(const BlockAxes<T, D>& a, int count, const Lattices<T>& lats, int l,
+                          Block<T, D>* __restrict st) {
+  const int* placement = lats.placement[l];
   int64_t base[kBlock];
   for (int p = 0; p < count; ++p) base[p] = 0;
   for (int k = 0; k < D; ++k) {
-    const T top = static_cast<T>(lat.n[k] - 1);
-    const int64_t top_base = lat.n[k] - 2;
-    for (int p = 0; p < count; ++p) {
-      T s = (x[p * D + k] - origin[k]) / dx - offset[k];
-      // Written so that NaN lands on 0 (both comparisons false): every index stays in
-      // bounds.
-      s = s > T(0) ? s : T(0);
-      s = s < top ? s : top;
-      // s >= 0, so truncation is floor.
-      int64_t b = static_cast<int64_t>(s);
-      b = b < top_base ? b : top_base;
-      f[k][p] = s - static_cast<T>(b);
-      base[p] += b * lat.stride[k];
-    }
+    const int64_t stride = lats.lat[l].stride[k];
+    const int64_t* lower = a.lower[k][placement[k]];
+    for (int p = 0; p < count; ++p) base[p] += lower[p] * stride;
   }
   for (int c = 0; c < (1 << D); ++c) {
-    int64_t shift = 0;
-    for (int k = 0; k < D; ++k) {
-      shift += ((c >> (D - 1 - k)) & 1) ? lat.stride[k] : 0;  // itertools.product order
-    }
+    const int64_t shift = lats.shift[l][c];
     for (int p = 0; p < count; ++p) st->index[c][p] = base[p] + shift;
     for (int p = 0; p < count; ++p) {
       T w = T(1);
       for (int k = 0; k < D; ++k) {
-        const T factor = ((c >> (D - 1 - k)) & 1) ? f[k][p] : T(1) - f[k][p];
+        const T f = a.fraction[k][placement[k]][p];
+        const T factor = ((c >> (D - 1 - k)) & 1) ? f : T(1) - f;
         w = k == 0 ? factor : w * factor;
       }
       st->weight[c][p] = w;
@@ -118,176 +125,341 @@ inline void block_stencil(const T* __restrict x, int count, const T* origin, T d
 
 constexpr int64_t kMinPointsPerThread = 32768;
 
-// Adds the points [begin, end) into `out` ([nodes, C], already initialised). C is a
-// template argument so that a point's values stay in registers.
+// Runs body(begin, end, part) over the points [0, points): all on this thread (part 0)
+// below ~64k points, where a thread start (~50 us) is not worth it, else the second half on
+// a second thread (part 1). Returns whether part 1 ran.
+template <typename Body>
+bool over_two_threads(int64_t points, Body&& body) {
+  if (points < 2 * kMinPointsPerThread) {
+    body(int64_t{0}, points, 0);
+    return false;
+  }
+  const int64_t half = points / 2;
+  std::thread worker;
+  try {
+    worker = std::thread([&] { body(half, points, 1); });
+  } catch (const std::system_error&) {  // no thread to be had: all points on this one
+    body(int64_t{0}, points, 0);
+    return false;
+  }
+  body(int64_t{0}, half, 0);
+  worker.join();
+  return true;
+}
+
+// Adds the points [begin, end) into `out[l]` ([nodes_l, C], already initialised), lattice l
+// taking channels values[p][l][0:C] of values [N, count, C]. C is a template argument so
+// that a point's values stay in registers. Each node receives its points in point order,
+// whatever the number of lattices. Widens [low[l], high[l]] to the nodes written.
 template <typename T, int D, int C>
 void splat_range(const T* __restrict x, const T* __restrict values, int64_t begin,
-                 int64_t end, const T* origin, T dx, const T* offset, const Lattice& lat,
-                 T* __restrict out) {
+                 int64_t end, const T* origin, T dx, const Lattices<T>& lats,
+                 T* const* out, int64_t* low, int64_t* high) {
   Block<T, D> st;
+  BlockAxes<T, D> axes;
+  const int64_t row = static_cast<int64_t>(lats.count) * C;
   for (int64_t first = begin; first < end; first += kBlock) {
     const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
-    block_stencil<T, D>(x + first * D, count, origin, dx, offset, lat, &st);
-    for (int p = 0; p < count; ++p) {
-      const T* v = values + (first + p) * C;
-      for (int c = 0; c < (1 << D); ++c) {
-        T* node = out + st.index[c][p] * C;
-        for (int j = 0; j < C; ++j) node[j] += st.weight[c][p] * v[j];
+    block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
+    for (int l = 0; l < lats.count; ++l) {
+      block_corners<T, D>(axes, count, lats, l, &st);
+      // Corner 0 is a point's lowest node, the last corner its highest.
+      for (int p = 0; p < count; ++p) {
+        low[l] = st.index[0][p] < low[l] ? st.index[0][p] : low[l];
+        const int64_t top = st.index[(1 << D) - 1][p];
+        high[l] = top > high[l] ? top : high[l];
+      }
+      T* __restrict target = out[l];
+      for (int p = 0; p < count; ++p) {
+        const T* v = values + (first + p) * row + l * C;
+        // Corners 2m and 2m + 1 are neighbouring nodes along the last axis (stride 1), so
+        // their 2C channels are contiguous: one vector read-modify-write per pair.
+        for (int m = 0; m < (1 << (D - 1)); ++m) {
+          T* node = target + st.index[2 * m][p] * C;
+          const T lower = st.weight[2 * m][p], upper = st.weight[2 * m + 1][p];
+          for (int j = 0; j < C; ++j) node[j] += lower * v[j];
+          for (int j = 0; j < C; ++j) node[C + j] += upper * v[j];
+        }
       }
     }
   }
 }
 
-// Large inputs: the two halves of the points go to two threads and two buffers, summed at
-// the end (the scatter's read-modify-writes would race in one buffer); below ~64k points
-// a thread start (~50 us) and the extra buffer are not worth it.
+// The second thread's buffer for lattice l, kept per calling thread between calls and all
+// zero between them: a call takes back out what it added when it sums into the result. So
+// a call allocates nothing after the first (fresh pages cost a fault each) and zeroes and
+// sums only the nodes its second half of the points reached.
+template <typename T>
+std::vector<T>& second_buffer(int l) {
+  thread_local std::vector<T> buffers[3];
+  return buffers[l];
+}
+
+// Large inputs: the two halves of the points go to two threads and two sets of buffers,
+// summed at the end (the scatter's read-modify-writes would race in one buffer).
 template <typename T, int D, int C>
 void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T dx,
-                const T* offset, const Lattice& lat, T* out) {
-  const int64_t size = lat.nodes * C;
-  for (int64_t i = 0; i < size; ++i) out[i] = T(0);
-  if (points < 2 * kMinPointsPerThread) {
-    splat_range<T, D, C>(x, values, 0, points, origin, dx, offset, lat, out);
-    return;
-  }
-  const int64_t half = points / 2;
-  std::vector<T> second(static_cast<size_t>(size), T(0));
-  std::thread worker;
-  try {
-    worker = std::thread([&] {
-      splat_range<T, D, C>(x, values, half, points, origin, dx, offset, lat, second.data());
-    });
-  } catch (const std::system_error&) {  // no thread to be had: all points on this one
-    splat_range<T, D, C>(x, values, 0, points, origin, dx, offset, lat, out);
-    return;
-  }
-  splat_range<T, D, C>(x, values, 0, half, origin, dx, offset, lat, out);
-  worker.join();
-  for (int64_t i = 0; i < size; ++i) out[i] += second[i];
-}
-
-// Interpolation, the transpose of the splat: out[p] = sum_c w_pc field[node_pc], summed over
-// the corners in grid.gather's order. The per-point sums stay in registers (accumulating
-// through `out`, which the compiler must assume may alias `field`, chains every corner
-// through a store and a reload).
-template <typename T, int D, int C>
-void gather_range(const T* __restrict x, const T* __restrict field, int64_t begin,
-                  int64_t end, const T* origin, T dx, const T* offset, const Lattice& lat,
-                  T* __restrict out) {
-  Stencil<T, D> st;
-  for (int64_t p = begin; p < end; ++p) {
-    point_stencil<T, D>(x + p * D, origin, dx, offset, lat, &st);
-    T sum[C];
-    for (int j = 0; j < C; ++j) sum[j] = T(0);
-    for (int c = 0; c < (1 << D); ++c) {
-      const T* node = field + st.index[c] * C;
-      for (int j = 0; j < C; ++j) sum[j] += st.weight[c] * node[j];
+                const Lattices<T>& lats, T* const* out) {
+  T* second[3];
+  int64_t low[2][3], high[2][3];
+  for (int l = 0; l < lats.count; ++l) {
+    const int64_t size = lats.lat[l].nodes * C;
+    for (int64_t i = 0; i < size; ++i) out[l][i] = T(0);
+    std::vector<T>& buffer = second_buffer<T>(l);
+    if (points >= 2 * kMinPointsPerThread && buffer.size() < static_cast<size_t>(size)) {
+      buffer.assign(static_cast<size_t>(size), T(0));
     }
-    for (int j = 0; j < C; ++j) out[p * C + j] = sum[j];
+    second[l] = buffer.data();
+    for (int part = 0; part < 2; ++part) {
+      low[part][l] = lats.lat[l].nodes;
+      high[part][l] = -1;
+    }
+  }
+  const bool split = over_two_threads(points, [&](int64_t begin, int64_t end, int part) {
+    splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, part ? second : out,
+                         low[part], high[part]);
+  });
+  if (!split) return;
+  for (int l = 0; l < lats.count; ++l) {
+    for (int64_t i = low[1][l] * C; i < (high[1][l] + 1) * C; ++i) {
+      out[l][i] += second[l][i];
+      second[l][i] = T(0);
+    }
   }
 }
 
-// Points are independent here, so two threads take one half each.
+// Interpolation, the transpose of the splat: out[p][j][l] = sum_c w_pc field_l[node_pc][j],
+// summed over the corners in grid.gather's order, for lattice l of `count` (out [N, C,
+// count]). The per-point sums stay in registers (accumulating through `out`, which the
+// compiler must assume may alias the fields, chains every corner through a store and a
+// reload). Points are independent, so two threads take one half each.
 template <typename T, int D, int C>
-void gather_rows(const T* x, const T* field, int64_t points, const T* origin, T dx,
-                 const T* offset, const Lattice& lat, T* out) {
-  if (points < 2 * kMinPointsPerThread) {
-    gather_range<T, D, C>(x, field, 0, points, origin, dx, offset, lat, out);
-    return;
-  }
-  const int64_t half = points / 2;
-  std::thread worker;
-  try {
-    worker = std::thread(
-        [&] { gather_range<T, D, C>(x, field, half, points, origin, dx, offset, lat, out); });
-  } catch (const std::system_error&) {  // no thread to be had: all points on this one
-    gather_range<T, D, C>(x, field, 0, points, origin, dx, offset, lat, out);
-    return;
-  }
-  gather_range<T, D, C>(x, field, 0, half, origin, dx, offset, lat, out);
-  worker.join();
+void gather_rows(const T* x, const T* const* fields, int64_t points, const T* origin, T dx,
+                 const Lattices<T>& lats, T* out) {
+  over_two_threads(points, [&](int64_t begin, int64_t end, int) {
+    Block<T, D> st;
+    BlockAxes<T, D> axes;
+    const int stride = lats.count;
+    for (int64_t first = begin; first < end; first += kBlock) {
+      const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
+      block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
+      for (int l = 0; l < lats.count; ++l) {
+        block_corners<T, D>(axes, count, lats, l, &st);
+        const T* __restrict field = fields[l];
+        for (int p = 0; p < count; ++p) {
+          T sum[C];
+          for (int j = 0; j < C; ++j) sum[j] = T(0);
+          for (int m = 0; m < (1 << (D - 1)); ++m) {  // corner pairs, as in the splat
+            const T* node = field + st.index[2 * m][p] * C;
+            const T lower = st.weight[2 * m][p], upper = st.weight[2 * m + 1][p];
+            for (int j = 0; j < C; ++j) sum[j] += lower * node[j];
+            for (int j = 0; j < C; ++j) sum[j] += upper * node[C + j];
+          }
+          T* __restrict o = out + (first + p) * C * stride;
+          for (int j = 0; j < C; ++j) o[j * stride + l] = sum[j];
+        }
+      }
+    }
+  });
 }
 
-// Dispatch on the channel count, which the loops take as a template argument.
-template <typename T, int D, bool kSplat>
-ffi::Error run(const T* x, const T* data, int64_t points, int64_t channels, const T* origin,
-               T dx, const T* offset, const Lattice& lat, T* out) {
-  switch (channels) {
-#define JAXFLIP_CHANNELS(C)                                                          \
-  case C:                                                                            \
-    if (kSplat) splat_rows<T, D, C>(x, data, points, origin, dx, offset, lat, out);  \
-    else gather_rows<T, D, C>(x, data, points, origin, dx, offset, lat, out);        \
+// Dispatch on the dimension and the channel count, which the loops take as template
+// arguments: f(d, c) gets them as std::integral_constant tags.
+template <int C>
+using Channels = std::integral_constant<int, C>;
+
+template <typename F>
+ffi::Error with_sizes(int dim, int64_t channels, F&& f) {
+  auto for_dim = [&](auto d) -> ffi::Error {
+    switch (channels) {
+      case 1: f(d, Channels<1>{}); break;
+      case 2: f(d, Channels<2>{}); break;
+      case 3: f(d, Channels<3>{}); break;
+      case 4: f(d, Channels<4>{}); break;
+      default: return ffi::Error::InvalidArgument("hat kernel: 1 to 4 channels");
+    }
     return ffi::Error::Success();
-    JAXFLIP_CHANNELS(1)
-    JAXFLIP_CHANNELS(2)
-    JAXFLIP_CHANNELS(3)
-    JAXFLIP_CHANNELS(4)
-#undef JAXFLIP_CHANNELS
-    default:
-      return ffi::Error::InvalidArgument("hat kernel: 1 to 4 channels");
-  }
+  };
+  return dim == 2 ? for_dim(std::integral_constant<int, 2>{})
+                  : for_dim(std::integral_constant<int, 3>{});
 }
 
-// kSplat: data are per-point values [N, C], the result is per node [nodes, C].
-// Otherwise: data is a lattice field [nodes, C], the result per point [N, C].
-template <ffi::DataType DT, bool kSplat>
-ffi::Error hat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> data, ffi::Result<ffi::Buffer<DT>> out,
-                    ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
-                    ffi::Span<const double> offset, double dx) {
-  using T = ffi::NativeType<DT>;
-  const auto x_dims = x.dimensions();
-  const auto d_dims = data.dimensions();
-  const auto o_dims = out->dimensions();
-  if (x_dims.size() != 2 || d_dims.size() != 2 || o_dims.size() != 2) {
-    return ffi::Error::InvalidArgument("hat kernel: x, data and result must be 2D");
+// The lattices from the attributes: `shape` and `offset` hold `count` rows of d entries.
+template <typename T>
+ffi::Error read_lattices(int dim, int count, ffi::Span<const int64_t> shape,
+                         ffi::Span<const double> offset, Lattices<T>* lats) {
+  if (count < 1 || count > 3 || static_cast<int>(shape.size()) != count * dim ||
+      static_cast<int>(offset.size()) != count * dim) {
+    return ffi::Error::InvalidArgument("hat kernel: 1 to 3 lattices of d-entry attributes");
   }
-  const int dim = static_cast<int>(x_dims[1]);
-  if ((dim != 2 && dim != 3) || static_cast<int>(shape.size()) != dim ||
-      static_cast<int>(origin.size()) != dim || static_cast<int>(offset.size()) != dim) {
-    return ffi::Error::InvalidArgument("hat kernel: d must be 2 or 3 with d-entry attributes");
+  lats->count = count;
+  for (int l = 0; l < count; ++l) {
+    Lattice& lat = lats->lat[l];
+    lat.nodes = 1;
+    for (int k = dim - 1; k >= 0; --k) {
+      const int64_t n = shape[l * dim + k];
+      if (n < 2) return ffi::Error::InvalidArgument("hat kernel: >= 2 nodes per axis");
+      lat.n[k] = n;
+      lat.stride[k] = lat.nodes;
+      lat.nodes *= n;
+    }
   }
-  Lattice lat;
-  lat.nodes = 1;
-  for (int k = dim - 1; k >= 0; --k) {
-    if (shape[k] < 2) return ffi::Error::InvalidArgument("hat kernel: >= 2 nodes per axis");
-    lat.n[k] = shape[k];
-    lat.stride[k] = lat.nodes;
-    lat.nodes *= shape[k];
-  }
-  const int64_t points = x_dims[0];
-  const int64_t data_rows = kSplat ? points : lat.nodes;
-  const int64_t out_rows = kSplat ? lat.nodes : points;
-  if (d_dims[0] != data_rows || o_dims[0] != out_rows || o_dims[1] != d_dims[1]) {
-    return ffi::Error::InvalidArgument("hat kernel: data or result rows do not match");
-  }
-  T o[3], off[3];
+  // Each axis' placements: the first lattice's, and at most one other.
+  lats->placements = 1;
   for (int k = 0; k < dim; ++k) {
-    o[k] = static_cast<T>(origin[k]);
-    off[k] = static_cast<T>(offset[k]);
+    int placements = 0;
+    for (int l = 0; l < count; ++l) {
+      const T o = static_cast<T>(offset[l * dim + k]);
+      const int64_t n = lats->lat[l].n[k];
+      int v = 0;
+      while (v < placements && !(lats->offset[k][v] == o && lats->n[k][v] == n)) ++v;
+      if (v == 2) {
+        return ffi::Error::InvalidArgument(
+            "hat kernel: lattices may take at most two placements along an axis");
+      }
+      if (v == placements) {
+        lats->offset[k][v] = o;
+        lats->n[k][v] = n;
+        ++placements;
+      }
+      lats->placement[l][k] = v;
+    }
+    if (placements == 2) {
+      lats->placements = 2;
+    } else {  // where another axis has two, the second slot is computed too: repeat the first
+      lats->offset[k][1] = lats->offset[k][0];
+      lats->n[k][1] = lats->n[k][0];
+    }
   }
-  const T h = static_cast<T>(dx);
-  const int64_t channels = d_dims[1];
-  return dim == 2 ? run<T, 2, kSplat>(x.typed_data(), data.typed_data(), points, channels, o,
-                                      h, off, lat, out->typed_data())
-                  : run<T, 3, kSplat>(x.typed_data(), data.typed_data(), points, channels, o,
-                                      h, off, lat, out->typed_data());
+  for (int l = 0; l < count; ++l) {
+    for (int c = 0; c < (1 << dim); ++c) {
+      int64_t shift = 0;
+      for (int k = 0; k < dim; ++k) {
+        shift += ((c >> (dim - 1 - k)) & 1) ? lats->lat[l].stride[k] : 0;
+      }
+      lats->shift[l][c] = shift;
+    }
+  }
+  return ffi::Error::Success();
+}
+
+// x [N, d], d = 2 or 3, with a d-entry origin; writes the origin in T.
+template <typename T, typename Dims>
+ffi::Error read_points(const Dims& x_dims, ffi::Span<const double> origin, T* o) {
+  if (x_dims.size() != 2 || (x_dims[1] != 2 && x_dims[1] != 3) ||
+      static_cast<int64_t>(origin.size()) != x_dims[1]) {
+    return ffi::Error::InvalidArgument("hat kernel: x must be [N, d], d = 2 or 3, d origins");
+  }
+  for (int64_t k = 0; k < x_dims[1]; ++k) o[k] = static_cast<T>(origin[k]);
+  return ffi::Error::Success();
+}
+
+// Splat of values [N, C] onto one lattice ([nodes, C]), or, with `count` lattices
+// (`RemainingRets`, one per lattice), of values [N, count, C] onto lattice l's [nodes_l, C].
+template <ffi::DataType DT>
+ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingRets outs,
+                      ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
+                      ffi::Span<const double> offset, double dx) {
+  using T = ffi::NativeType<DT>;
+  T o[3];
+  if (auto error = read_points<T>(x.dimensions(), origin, o); error.failure()) return error;
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
+  const int count = static_cast<int>(outs.size());
+  Lattices<T> lats;
+  if (auto error = read_lattices(dim, count, shape, offset, &lats); error.failure()) {
+    return error;
+  }
+  const auto v_dims = values.dimensions();
+  const bool one = count == 1 && v_dims.size() == 2;
+  if (!one && !(v_dims.size() == 3 && v_dims[1] == count)) {
+    return ffi::Error::InvalidArgument("hat kernel: values must be [N, C] or [N, lattices, C]");
+  }
+  const int64_t channels = v_dims[v_dims.size() - 1];
+  if (v_dims[0] != points) return ffi::Error::InvalidArgument("hat kernel: values rows != N");
+  T* out[3];
+  for (int l = 0; l < count; ++l) {
+    auto result = outs.get<ffi::Buffer<DT>>(l);
+    if (!result.has_value()) return ffi::Error::InvalidArgument("hat kernel: result type");
+    const auto o_dims = (*result)->dimensions();
+    if (o_dims.size() != 2 || o_dims[0] != lats.lat[l].nodes || o_dims[1] != channels) {
+      return ffi::Error::InvalidArgument("hat kernel: a result is not [nodes, C]");
+    }
+    out[l] = (*result)->typed_data();
+  }
+  return with_sizes(dim, channels, [&](auto d, auto c) {
+    splat_rows<T, decltype(d)::value, decltype(c)::value>(
+        x.typed_data(), values.typed_data(), points, o, static_cast<T>(dx), lats, out);
+  });
+}
+
+// Interpolation of one field [nodes, C] at the points ([N, C]), or of `count` fields
+// (`RemainingArgs`, one per lattice, each [nodes_l, C]) into [N, C, count].
+template <ffi::DataType DT>
+ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
+                       ffi::Result<ffi::Buffer<DT>> out, ffi::Span<const int64_t> shape,
+                       ffi::Span<const double> origin, ffi::Span<const double> offset,
+                       double dx) {
+  using T = ffi::NativeType<DT>;
+  T o[3];
+  if (auto error = read_points<T>(x.dimensions(), origin, o); error.failure()) return error;
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
+  const int count = static_cast<int>(fields.size());
+  Lattices<T> lats;
+  if (auto error = read_lattices(dim, count, shape, offset, &lats); error.failure()) {
+    return error;
+  }
+  const T* data[3];
+  int64_t channels = 0;
+  for (int l = 0; l < count; ++l) {
+    auto field = fields.get<ffi::Buffer<DT>>(l);
+    if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
+    const auto f_dims = field->dimensions();
+    if (f_dims.size() != 2 || f_dims[0] != lats.lat[l].nodes ||
+        (l > 0 && f_dims[1] != channels)) {
+      return ffi::Error::InvalidArgument("hat kernel: fields must be [nodes, C], one C");
+    }
+    channels = f_dims[1];
+    data[l] = field->typed_data();
+  }
+  const auto o_dims = out->dimensions();
+  const bool shape_ok =
+      o_dims[1] == channels && ((o_dims.size() == 2 && count == 1) ||
+                                (o_dims.size() == 3 && o_dims[2] == count));
+  if (!shape_ok || o_dims[0] != points) {
+    return ffi::Error::InvalidArgument("hat kernel: result must be [N, C] or [N, C, lattices]");
+  }
+  return with_sizes(dim, channels, [&](auto d, auto c) {
+    gather_rows<T, decltype(d)::value, decltype(c)::value>(
+        x.typed_data(), data, points, o, static_cast<T>(dx), lats, out->typed_data());
+  });
 }
 
 }  // namespace
 
-// One handler per operation and precision, all with the same binding.
-#define JAXFLIP_HAT_HANDLER(name, DT, kSplat)                                \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (hat_call<DT, kSplat>),                \
-                                ffi::Ffi::Bind()                             \
-                                    .Arg<ffi::Buffer<DT>>()                  \
-                                    .Arg<ffi::Buffer<DT>>()                  \
-                                    .Ret<ffi::Buffer<DT>>()                  \
-                                    .Attr<ffi::Span<const int64_t>>("shape") \
-                                    .Attr<ffi::Span<const double>>("origin") \
-                                    .Attr<ffi::Span<const double>>("offset") \
-                                    .Attr<double>("dx"));
+// One handler per operation and precision. The lattice attributes hold one row of d entries
+// per lattice: one row for `splat`/`interpolate`, d rows for the MAC faces.
+#define JAXFLIP_HAT_ATTRS                          \
+  .Attr<ffi::Span<const int64_t>>("shape")         \
+      .Attr<ffi::Span<const double>>("origin")     \
+      .Attr<ffi::Span<const double>>("offset")     \
+      .Attr<double>("dx")
 
-JAXFLIP_HAT_HANDLER(JaxflipHatSplatF32, ffi::F32, true)
-JAXFLIP_HAT_HANDLER(JaxflipHatSplatF64, ffi::F64, true)
-JAXFLIP_HAT_HANDLER(JaxflipHatGatherF32, ffi::F32, false)
-JAXFLIP_HAT_HANDLER(JaxflipHatGatherF64, ffi::F64, false)
+#define JAXFLIP_HAT_SPLAT(name, DT)                                                   \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_call<DT>,                                 \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingRets() JAXFLIP_HAT_ATTRS);
+#define JAXFLIP_HAT_GATHER(name, DT)                                                  \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_call<DT>,                                \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
+
+JAXFLIP_HAT_SPLAT(JaxflipHatSplatF32, ffi::F32)
+JAXFLIP_HAT_SPLAT(JaxflipHatSplatF64, ffi::F64)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherF32, ffi::F32)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
