@@ -21,9 +21,9 @@ How they are used:
   for bit, as d one-lattice calls, for a third of the passes over x and of the stencil
   arithmetic. With `Config.transfer_kernels == "native"`, float32 or float64 and 1-4
   channels they call the kernel on the CPU (`lax.platform_dependent`: any other platform
-  lowers the XLA expression); otherwise the XLA expression. Derivatives never go through the kernel: a
-  `custom_jvp` takes the tangent of the XLA expression, so forward mode, reverse mode and
-  the finite-difference tests see exactly the XLA derivative.
+  lowers the XLA expression); otherwise the XLA expression. Derivatives never go through
+  the kernel: a `custom_jvp` takes the tangent of the XLA expression, so forward mode,
+  reverse mode and the finite-difference tests see exactly the XLA derivative.
 - `mgpcg(b, levels, ...)` is the `solve` of the pressure's `lax.custom_linear_solve` with
   `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
   levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and

@@ -150,7 +150,8 @@ bool over_two_threads(int64_t points, Body&& body) {
 // Adds the points [begin, end) into `out[l]` ([nodes_l, C], already initialised), lattice l
 // taking channels values[p][l][0:C] of values [N, count, C]. C is a template argument so
 // that a point's values stay in registers. Each node receives its points in point order,
-// whatever the number of lattices. Widens [low[l], high[l]] to the nodes written.
+// whatever the number of lattices. Widens [low[l], high[l]] to the nodes written, where
+// given.
 template <typename T, int D, int C>
 void splat_range(const T* __restrict x, const T* __restrict values, int64_t begin,
                  int64_t end, const T* origin, T dx, const Lattices<T>& lats,
@@ -163,11 +164,12 @@ void splat_range(const T* __restrict x, const T* __restrict values, int64_t begi
     block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
     for (int l = 0; l < lats.count; ++l) {
       block_corners<T, D>(axes, count, lats, l, &st);
-      // Corner 0 is a point's lowest node, the last corner its highest.
-      for (int p = 0; p < count; ++p) {
-        low[l] = st.index[0][p] < low[l] ? st.index[0][p] : low[l];
-        const int64_t top = st.index[(1 << D) - 1][p];
-        high[l] = top > high[l] ? top : high[l];
+      if (low != nullptr) {  // corner 0 is a point's lowest node, the last corner its highest
+        for (int p = 0; p < count; ++p) {
+          low[l] = st.index[0][p] < low[l] ? st.index[0][p] : low[l];
+          const int64_t top = st.index[(1 << D) - 1][p];
+          high[l] = top > high[l] ? top : high[l];
+        }
       }
       T* __restrict target = out[l];
       for (int p = 0; p < count; ++p) {
@@ -201,7 +203,7 @@ template <typename T, int D, int C>
 void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T dx,
                 const Lattices<T>& lats, T* const* out) {
   T* second[3];
-  int64_t low[2][3], high[2][3];
+  int64_t low[3], high[3];  // the nodes the second part writes
   for (int l = 0; l < lats.count; ++l) {
     const int64_t size = lats.lat[l].nodes * C;
     for (int64_t i = 0; i < size; ++i) out[l][i] = T(0);
@@ -210,18 +212,19 @@ void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T 
       buffer.assign(static_cast<size_t>(size), T(0));
     }
     second[l] = buffer.data();
-    for (int part = 0; part < 2; ++part) {
-      low[part][l] = lats.lat[l].nodes;
-      high[part][l] = -1;
-    }
+    low[l] = lats.lat[l].nodes;
+    high[l] = -1;
   }
   const bool split = over_two_threads(points, [&](int64_t begin, int64_t end, int part) {
-    splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, part ? second : out,
-                         low[part], high[part]);
+    if (part == 0) {
+      splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, out, nullptr, nullptr);
+    } else {
+      splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, second, low, high);
+    }
   });
   if (!split) return;
   for (int l = 0; l < lats.count; ++l) {
-    for (int64_t i = low[1][l] * C; i < (high[1][l] + 1) * C; ++i) {
+    for (int64_t i = low[l] * C; i < (high[l] + 1) * C; ++i) {
       out[l][i] += second[l][i];
       second[l][i] = T(0);
     }
