@@ -1,6 +1,6 @@
 """Validation report: jaxflip against experiment, theory and its own invariants.
 
-    python experiments/validate.py                 # full report, ~10-15 min on 2 cores
+    python experiments/validate.py                 # full report, ~5 min on 2 cores
     python experiments/validate.py --quick         # coarse grids, short runs, ~1-2 min
     python experiments/validate.py --only dam_break standing_wave --out /tmp/v
 
