@@ -427,10 +427,10 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
     data[l] = field->typed_data();
   }
   const auto o_dims = out->dimensions();
-  const bool shape_ok =
-      o_dims[1] == channels && ((o_dims.size() == 2 && count == 1) ||
-                                (o_dims.size() == 3 && o_dims[2] == count));
-  if (!shape_ok || o_dims[0] != points) {
+  const bool shape_ok = ((o_dims.size() == 2 && count == 1) ||
+                         (o_dims.size() == 3 && o_dims[2] == count)) &&
+                        o_dims[0] == points && o_dims[1] == channels;
+  if (!shape_ok) {
     return ffi::Error::InvalidArgument("hat kernel: result must be [N, C] or [N, C, lattices]");
   }
   return with_sizes(dim, channels, [&](auto d, auto c) {
