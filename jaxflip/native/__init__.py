@@ -298,13 +298,13 @@ def _dispatch(kind, x, data, config, lattices):
     """`_native` where the kernel takes the call, else the XLA expression.
 
     data: splat values [N, L, C]; or, for a gather, the L fields [M_l, C]."""
-    channels = {a.shape[-1] for a in (data if kind == "gather" else (data,))}
-    dtypes = {a.dtype for a in (data if kind == "gather" else (data,))}
+    arrays = data if kind == "gather" else (data,)
+    channels = {a.shape[-1] for a in arrays}
     usable = (
         config.transfer_kernels == "native"
         and len(channels) == 1
-        and 1 <= channels.pop() <= MAX_CHANNELS
-        and dtypes == {x.dtype}
+        and 1 <= min(channels) <= MAX_CHANNELS
+        and {a.dtype for a in arrays} == {x.dtype}
         and x.dtype in TARGETS
     )
     if not usable:

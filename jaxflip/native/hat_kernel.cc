@@ -346,15 +346,18 @@ ffi::Error read_lattices(int dim, int count, ffi::Span<const int64_t> shape,
   return ffi::Error::Success();
 }
 
-// x [N, d], d = 2 or 3, with a d-entry origin; writes the origin in T.
+// x [N, d], d = 2 or 3, with a d-entry origin (written in T to `o`), and `count`
+// lattices read into `lats` (`read_lattices`).
 template <typename T, typename Dims>
-ffi::Error read_points(const Dims& x_dims, ffi::Span<const double> origin, T* o) {
+ffi::Error read_geometry(const Dims& x_dims, int count, ffi::Span<const int64_t> shape,
+                         ffi::Span<const double> origin, ffi::Span<const double> offset, T* o,
+                         Lattices<T>* lats) {
   if (x_dims.size() != 2 || (x_dims[1] != 2 && x_dims[1] != 3) ||
       static_cast<int64_t>(origin.size()) != x_dims[1]) {
     return ffi::Error::InvalidArgument("hat kernel: x must be [N, d], d = 2 or 3, d origins");
   }
   for (int64_t k = 0; k < x_dims[1]; ++k) o[k] = static_cast<T>(origin[k]);
-  return ffi::Error::Success();
+  return read_lattices(static_cast<int>(x_dims[1]), count, shape, offset, lats);
 }
 
 // Splat of values [N, C] onto one lattice ([nodes, C]), or, with `count` lattices
@@ -364,15 +367,15 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
                       ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
                       ffi::Span<const double> offset, double dx) {
   using T = ffi::NativeType<DT>;
-  T o[3];
-  if (auto error = read_points<T>(x.dimensions(), origin, o); error.failure()) return error;
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
   const int count = static_cast<int>(outs.size());
+  T o[3];
   Lattices<T> lats;
-  if (auto error = read_lattices(dim, count, shape, offset, &lats); error.failure()) {
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+      error.failure()) {
     return error;
   }
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
   const auto v_dims = values.dimensions();
   const bool one = count == 1 && v_dims.size() == 2;
   if (!one && !(v_dims.size() == 3 && v_dims[1] == count)) {
@@ -404,15 +407,15 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
                        ffi::Span<const double> origin, ffi::Span<const double> offset,
                        double dx) {
   using T = ffi::NativeType<DT>;
-  T o[3];
-  if (auto error = read_points<T>(x.dimensions(), origin, o); error.failure()) return error;
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
   const int count = static_cast<int>(fields.size());
+  T o[3];
   Lattices<T> lats;
-  if (auto error = read_lattices(dim, count, shape, offset, &lats); error.failure()) {
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+      error.failure()) {
     return error;
   }
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
   const T* data[3];
   int64_t channels = 0;
   for (int l = 0; l < count; ++l) {
