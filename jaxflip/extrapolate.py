@@ -24,7 +24,10 @@ def _neighbour_sum(values: jnp.ndarray, mask: jnp.ndarray):
     neighbour (experiments/results/performance.md). The count is kept in the value dtype.
     """
     weight = mask.astype(values.dtype)
-    padded_values = jnp.pad(values * weight, 1)
+    # A select, not values * weight: a face that is not valid adds nothing even where it
+    # holds a NaN or an inf (XLA rewrites the product into this select in places, so the
+    # product's result depended on how the expression was compiled).
+    padded_values = jnp.pad(jnp.where(mask, values, 0), 1)
     padded_weight = jnp.pad(weight, 1)
     ndim = values.ndim
     total = jnp.zeros_like(values)

@@ -12,8 +12,10 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def rng():
+    """A fresh generator per test: each test's draws are the same whichever tests run before
+    it, in whichever process (the suite is spread over worker processes)."""
     return np.random.default_rng(0)
 
 

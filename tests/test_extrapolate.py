@@ -46,3 +46,13 @@ def test_unfillable_faces_stay_untouched():
     fillable = jnp.ones((5, 5), bool).at[2, 3].set(False)
     out, ok = extrapolate_component(values * 0 + values.at[2, 3].set(7.0), valid, fillable, 2)
     assert not bool(ok[2, 3]) and float(out[2, 3]) == 7.0
+
+
+@pytest.mark.parametrize("odd", [np.nan, np.inf])
+def test_a_non_finite_value_on_a_face_that_is_not_valid_spreads_nowhere(odd):
+    values = jnp.zeros((6, 6)).at[2, 3].set(1.0).at[2, 2].set(odd)
+    valid = jnp.zeros((6, 6), bool).at[2, 3].set(True)
+    out, ok = extrapolate_component(values, valid, jnp.ones((6, 6), bool), 2)
+    filled = np.asarray(ok) & ~np.asarray(valid)
+    assert filled.sum() == 12  # the Manhattan ball of radius 2 round [2, 3], less its centre
+    np.testing.assert_array_equal(np.asarray(out)[filled], 1.0)
