@@ -25,8 +25,8 @@ def _neighbour_sum(values: jnp.ndarray, mask: jnp.ndarray):
     """
     weight = mask.astype(values.dtype)
     # A select, not values * weight: a face that is not valid adds nothing even where it
-    # holds a NaN or an inf (XLA rewrites the product into this select in places, so the
-    # product's result depended on how the expression was compiled).
+    # holds a NaN or an inf. (Jitted, XLA rewrote the product into this select anyway;
+    # evaluated op by op, NaN * 0 would have spread.)
     padded_values = jnp.pad(jnp.where(mask, values, 0), 1)
     padded_weight = jnp.pad(weight, 1)
     ndim = values.ndim

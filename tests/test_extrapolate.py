@@ -1,5 +1,6 @@
 """Velocity extrapolation into the air."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -50,9 +51,15 @@ def test_unfillable_faces_stay_untouched():
 
 @pytest.mark.parametrize("odd", [np.nan, np.inf])
 def test_a_non_finite_value_on_a_face_that_is_not_valid_spreads_nowhere(odd):
+    # The odd face is not fillable either, so it keeps its value while its neighbours fill.
     values = jnp.zeros((6, 6)).at[2, 3].set(1.0).at[2, 2].set(odd)
     valid = jnp.zeros((6, 6), bool).at[2, 3].set(True)
-    out, ok = extrapolate_component(values, valid, jnp.ones((6, 6), bool), 2)
-    filled = np.asarray(ok) & ~np.asarray(valid)
-    assert filled.sum() == 12  # the Manhattan ball of radius 2 round [2, 3], less its centre
-    np.testing.assert_array_equal(np.asarray(out)[filled], 1.0)
+    fillable = jnp.ones((6, 6), bool).at[2, 2].set(False)
+    for evaluate in (jax.jit, lambda f: f):  # compiled whole, and op by op
+        with jax.disable_jit(evaluate is not jax.jit):
+            out, ok = evaluate(extrapolate_component)(values, valid, fillable, 2)
+        filled = np.asarray(ok) & ~np.asarray(valid)
+        # The Manhattan ball of radius 2 round [2, 3] (13 faces), less its centre, the odd
+        # face and [2, 1], which only the odd face would have reached.
+        assert filled.sum() == 10 and not ok[2, 2] and not ok[2, 1]
+        np.testing.assert_array_equal(np.asarray(out)[filled], 1.0)
