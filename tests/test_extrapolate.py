@@ -55,9 +55,9 @@ def test_a_non_finite_value_on_a_face_that_is_not_valid_spreads_nowhere(odd):
     values = jnp.zeros((6, 6)).at[2, 3].set(1.0).at[2, 2].set(odd)
     valid = jnp.zeros((6, 6), bool).at[2, 3].set(True)
     fillable = jnp.ones((6, 6), bool).at[2, 2].set(False)
-    for evaluate in (jax.jit, lambda f: f):  # compiled whole, and op by op
-        with jax.disable_jit(evaluate is not jax.jit):
-            out, ok = evaluate(extrapolate_component)(values, valid, fillable, 2)
+    for op_by_op in (False, True):  # the layer loop compiled, and evaluated op by op
+        with jax.disable_jit(op_by_op):
+            out, ok = extrapolate_component(values, valid, fillable, 2)
         filled = np.asarray(ok) & ~np.asarray(valid)
         # The Manhattan ball of radius 2 round [2, 3] (13 faces), less its centre, the odd
         # face and [2, 1], which only the odd face would have reached.
