@@ -173,27 +173,36 @@ def _liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
     return jnp.where(surface, kick, 0.0)
 
 
-@jax.custom_jvp
-def _gated_liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
-    # At the default amplitude 0 the pattern is not evaluated at all (ten sines per
-    # particle in 3D: 34 ms at 201k particles); a zero kick is returned instead.
+def _kicked(params: Params, v, x, surface, t, dt) -> jnp.ndarray:
+    """[N, d] v with the liveliness kick added to its vertical component."""
+    return v.at[:, UP].add(_liveliness_kick(params, x, surface, t, dt))
+
+
+def _kicked_at_surface(config: Config, params: Params, v, x, alive, fluid, solid, t, dt):
+    """`_kicked` on the particles that `surface_particles` finds."""
+    return _kicked(params, v, x, surface_particles(x, alive, fluid, solid, config), t, dt)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _when_lively(kicked, params: Params, v, *args) -> jnp.ndarray:
+    # At the default amplitude 0 neither the pattern (ten sines per particle in 3D: 34 ms
+    # at 201k particles) nor the surface particles nor the update of v are evaluated; v is
+    # returned as it is.
     return lax.cond(
         params.liveliness_amplitude != 0,
-        _liveliness_kick,
-        lambda params, x, surface, t, dt: jnp.zeros(x.shape[:1], x.dtype),
+        kicked,
+        lambda params, v, *args: v,
         params,
-        x,
-        surface,
-        t,
-        dt,
+        v,
+        *args,
     )
 
 
-@_gated_liveliness_kick.defjvp
-def _gated_liveliness_kick_jvp(primals, tangents):
-    # Differentiated, the pattern is always evaluated: d kick / d amplitude = s(x, t) dt is
+@_when_lively.defjvp
+def _when_lively_jvp(kicked, primals, tangents):
+    # Differentiated, the kick is always evaluated: d kick / d amplitude = s(x, t) dt is
     # not zero at amplitude 0, so an optimisation may switch the force on from "off".
-    return jax.jvp(_liveliness_kick, primals, tangents)
+    return jax.jvp(kicked, primals, tangents)
 
 
 def apply_liveliness(
@@ -209,4 +218,28 @@ def apply_liveliness(
     with jax.named_scope("liveliness"):
         t = jnp.asarray(t, x.dtype)
         dt = jnp.asarray(dt, x.dtype)
-        return v.at[:, UP].add(_gated_liveliness_kick(params, x, surface, t, dt))
+        return _when_lively(_kicked, params, v, x, surface, t, dt)
+
+
+def apply_surface_liveliness(
+    v: jnp.ndarray,
+    x: jnp.ndarray,
+    alive: jnp.ndarray,
+    fluid: jnp.ndarray,
+    solid: jnp.ndarray,
+    t,
+    params: Params,
+    dt,
+    config: Config,
+) -> jnp.ndarray:
+    """`apply_liveliness` on the `surface_particles`, which are only found when the force is
+    on: at 201k particles in 3D finding them cost ~1 ms of a step with the force off.
+
+    Args:
+      v, x: [N, d]; alive: [N] bool; fluid, solid: [*shape] bool cells; t, dt: [] s.
+    """
+    with jax.named_scope("liveliness"):
+        t = jnp.asarray(t, x.dtype)
+        dt = jnp.asarray(dt, x.dtype)
+        kicked = functools.partial(_kicked_at_surface, config)
+        return _when_lively(kicked, params, v, x, alive, fluid, solid, t, dt)

@@ -84,8 +84,7 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
     phi = surface.liquid_sdf(x, alive, config) if config.free_surface == "ghost" else None
     v = forces.apply_acceleration(v, acceleration, alive, dt)
-    at_surface = forces.surface_particles(x, alive, fluid, solid, config)
-    v = forces.apply_liveliness(v, x, at_surface, t, params, dt)
+    v = forces.apply_surface_liveliness(v, x, alive, fluid, solid, t, params, dt, config)
     u, valid = transfer.p2g(x, v, alive, config, affine if apic else None)
     u, _ = extrapolate.extrapolate(u, valid, solid_face, layers)
     # The FLIP reference field is saved before the boundary is enforced (thesis order: copy

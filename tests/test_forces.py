@@ -143,3 +143,40 @@ def test_liveliness_gradient_is_exact_at_the_default_amplitude_zero(dim):
     # Reverse mode through jit and vmap as well.
     batched = jax.jit(jax.vmap(jax.grad(kick_sum)))(jnp.asarray([0.0, 1.0], jnp.float64))
     np.testing.assert_allclose(batched, [expected, expected], rtol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_step_s_liveliness_finds_the_surface_only_when_on_and_keeps_its_gradient(dim):
+    """`apply_surface_liveliness` (the step's: surface particles found inside the amplitude
+    gate) gives `apply_liveliness` on `surface_particles`, on and off, and the same
+    derivative with respect to the amplitude at its default 0."""
+    import jaxflip
+    from jaxflip import surface
+
+    scene = jaxflip.scenes.tank(dim=dim, resolution=12, fill_height=0.5)
+    config, params = scene.config, scene.params
+    x, alive = scene.state.x, scene.state.alive
+    v = jnp.asarray(np.random.default_rng(dim).normal(size=x.shape))
+    solid = jnp.zeros(config.shape, bool)
+    fluid = surface.mark_fluid(x, alive, solid, config)
+    top = forces.surface_particles(x, alive, fluid, solid, config)
+    assert 0 < int(jnp.sum(top)) < int(jnp.sum(alive))
+    t, dt = 0.3, 0.01
+
+    def explicit(amplitude):
+        p = params.replace(liveliness_amplitude=amplitude)
+        return forces.apply_liveliness(v, x, top, t, p, dt)
+
+    def gated(amplitude):
+        p = params.replace(liveliness_amplitude=amplitude)
+        return forces.apply_surface_liveliness(v, x, alive, fluid, solid, t, p, dt, config)
+
+    for amplitude in (0.0, 2.0):
+        a = jnp.asarray(amplitude, jnp.float64)
+        np.testing.assert_array_equal(np.asarray(jax.jit(gated)(a)), jax.jit(explicit)(a))
+    zero = jnp.asarray(0.0, jnp.float64)
+    np.testing.assert_array_equal(np.asarray(gated(zero)), np.asarray(v))
+    d_gated = jax.grad(lambda a: jnp.sum(gated(a)[:, 1]))(zero)
+    d_explicit = jax.grad(lambda a: jnp.sum(explicit(a)[:, 1]))(zero)
+    assert float(d_gated) != 0.0
+    assert float(d_gated) == pytest.approx(float(d_explicit), rel=1e-12)
