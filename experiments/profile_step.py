@@ -86,7 +86,7 @@ def profile_case(dim: int, resolution: int, preconditioner: str, warm: int, repe
     near = step_module._faces_near(fluid, config)
     u_ext, _ = extrapolate.extrapolate(u_new, near, solid_face, layers)
     v_new, u_at_x = transfer.g2p(x, v1, alive, u_old, u_ext, params.flip_ratio, config)
-    x_new = advect.advect(x, alive, u_ext, u_at_x, v_new, dt, config)
+    u_advect = advect.velocity(x, u_ext, u_at_x, v_new, dt, config)
 
     def jit(f):
         return jax.jit(f)
@@ -139,22 +139,22 @@ def profile_case(dim: int, resolution: int, preconditioner: str, warm: int, repe
             (x, v1, alive, u_old, u_ext),
         ),
         (
-            f"advect ({config.advection})",
-            jit(lambda x, a, u, ux, vn: advect.advect(x, a, u, ux, vn, dt, config)),
-            (x, alive, u_ext, u_at_x, v_new),
+            f"advection velocity ({config.advection})",
+            jit(lambda x, u, ux, vn: advect.velocity(x, u, ux, vn, dt, config)),
+            (x, u_ext, u_at_x, v_new),
         ),
         (
-            "collide + dismiss",
+            "move + walls + dismiss",
             jit(
-                lambda x, v, a: dismiss.dismiss(
-                    *collide.collide_walls(
-                        x, v, a, params.collision_damping, params.friction, config
+                lambda x, u, v, a: dismiss.dismiss(
+                    *collide.advance_and_collide_walls(
+                        x, u, v, a, dt, params.collision_damping, params.friction, config
                     ),
                     a,
                     config,
                 )
             ),
-            (x_new, v_new, alive),
+            (x, u_advect, v_new, alive),
         ),
     ]
     rows = []

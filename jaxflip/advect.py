@@ -14,6 +14,31 @@ from jaxflip.config import Config
 from jaxflip.transfer import MACVelocity, sample_velocity
 
 
+def velocity(
+    x: jnp.ndarray,
+    u: MACVelocity,
+    u_at_x: jnp.ndarray,
+    v_particle: jnp.ndarray,
+    dt,
+    config: Config,
+) -> jnp.ndarray:
+    """[N, d] the velocity [m/s] that moves the particles for one substep, x <- x + dt * it.
+
+    Args:
+      x: [N, d] positions [m].
+      u: projected MAC velocity [m/s]; u_at_x: [N, d] u sampled at x (reused from G2P).
+      v_particle: [N, d] particle velocities after G2P (used by the "particle" scheme).
+      dt: [] substep [s].
+    """
+    with jax.named_scope("advect"):
+        if config.advection == "rk2":
+            midpoint = x + 0.5 * dt * u_at_x
+            return sample_velocity(u, midpoint, config)
+        if config.advection == "euler":
+            return u_at_x
+        return v_particle  # "particle"
+
+
 def advect(
     x: jnp.ndarray,
     alive: jnp.ndarray,
@@ -23,22 +48,14 @@ def advect(
     dt,
     config: Config,
 ) -> jnp.ndarray:
-    """Move live particles for one substep.
+    """Move live particles for one substep (the step moves them with
+    `collide.advance_and_collide_walls` and `velocity`, the same positions before the walls).
 
     Args:
-      x: [N, d] positions [m]; alive: [N] bool.
-      u: projected MAC velocity [m/s]; u_at_x: [N, d] u sampled at x (reused from G2P).
-      v_particle: [N, d] particle velocities after G2P (used by the "particle" scheme).
-      dt: [] substep [s].
+      x: [N, d] positions [m]; alive: [N] bool; the rest as in `velocity`.
 
     Returns: [N, d] new positions (dead particles unchanged).
     """
     with jax.named_scope("advect"):
-        if config.advection == "rk2":
-            midpoint = x + 0.5 * dt * u_at_x
-            x_new = x + dt * sample_velocity(u, midpoint, config)
-        elif config.advection == "euler":
-            x_new = x + dt * u_at_x
-        else:  # "particle"
-            x_new = x + dt * v_particle
+        x_new = x + dt * velocity(x, u, u_at_x, v_particle, dt, config)
         return jnp.where(alive[:, None], x_new, x)

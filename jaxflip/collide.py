@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxflip import colliders as collider_sdf
-from jaxflip import rows
+from jaxflip import native, rows
 from jaxflip.config import Config
 
 PUSH_ITERATIONS = 2
@@ -73,10 +74,7 @@ def collide_walls(
     Returns: (x, v) with escaped particles put back and their velocity responded.
     """
     with jax.named_scope("collide_walls"):
-        margin = config.wall_margin * config.dx
-        low = jnp.asarray(config.origin, x.dtype) + margin
-        high = jnp.asarray(config.origin, x.dtype) + jnp.asarray(config.domain_size, x.dtype)
-        high = high - margin
+        low, high = (jnp.asarray(bound) for bound in wall_bounds(config, x.dtype))
         below, above = x < low, x > high
         # Outward normal of the walls touched, summed over axes (a corner gets the diagonal).
         normal = below.astype(x.dtype) - above.astype(x.dtype)
@@ -87,6 +85,50 @@ def collide_walls(
         v_new = collision_response(v, normal, hit, damping, friction, config.wall_response)
         x_new = jnp.where(alive[:, None], jnp.clip(x, low, high), x)
         return x_new, v_new
+
+
+def wall_bounds(config: Config, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high): [d] corners [m] of the box `collide_walls` keeps particles in,
+    `config.wall_margin` cells inside the domain, in `dtype`."""
+    dtype = np.dtype(dtype)
+    margin = dtype.type(config.wall_margin * config.dx)
+    origin = np.asarray(config.origin, dtype)
+    return origin + margin, (origin + np.asarray(config.domain_size, dtype)) - margin
+
+
+def advance_and_collide_walls(
+    x: jnp.ndarray,
+    u: jnp.ndarray,
+    v: jnp.ndarray,
+    alive: jnp.ndarray,
+    dt,
+    damping,
+    friction,
+    config: Config,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Move live particles by u dt, then `collide_walls`: the end of a substep's advection.
+
+    With `config.transfer_kernels == "native"` this is one compiled pass over the particles
+    (`native.move_particles`; XLA took four to six passes over the [N, d] arrays for it),
+    with the derivative of the XLA expression.
+
+    Args:
+      x: [N, d] positions [m]; u: [N, d] the advection velocity [m/s] (`advect.velocity`);
+      v: [N, d] particle velocities [m/s]; alive: [N] bool; dt: [] s; damping, friction:
+      [] the `Params` damper and friction.
+
+    Returns: (x, v) after the move and the walls.
+    """
+    response = config.wall_response
+
+    def reference(x, u, v, alive, dt, damping, friction):
+        moved = jnp.where(alive[:, None], x + dt * u, x)
+        return collide_walls(moved, v, alive, damping, friction, config)
+
+    if config.transfer_kernels != "native":
+        return reference(x, u, v, alive, dt, damping, friction)
+    bounds = wall_bounds(config, x.dtype)
+    return native.move_particles(x, u, v, alive, dt, damping, friction, bounds, response, reference)
 
 
 def push_out(x: jnp.ndarray, alive: jnp.ndarray, colliders: tuple, margin) -> tuple:

@@ -113,9 +113,9 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
         u_at_x = v_new
     else:
         v_new, u_at_x = transfer.g2p(x, v, alive, u_old, u_new, params.flip_ratio, config)
-    x_new = advection.advect(x, alive, u_new, u_at_x, v_new, dt, config)
-    x_new, v_new = collide.collide_walls(
-        x_new, v_new, alive, params.collision_damping, params.friction, config
+    u_advect = advection.velocity(x, u_new, u_at_x, v_new, dt, config)
+    x_new, v_new = collide.advance_and_collide_walls(
+        x, u_advect, v_new, alive, dt, params.collision_damping, params.friction, config
     )
     if config.colliders:
         x_new, v_new = collide.collide_colliders(

@@ -243,3 +243,114 @@ def test_the_built_library_is_reused():
 def test_transfer_kernels_is_validated():
     with pytest.raises(ValueError, match="transfer_kernels"):
         _config(2, "cuda")
+
+
+def _crossing_particles(config, rng, n, dtype):
+    """(x, u, v, alive): particles moving across the walls in dt = 0.05 s, a tenth dead, one
+    beyond a corner (three walls at once), and non-finite rows."""
+    size = np.asarray(config.domain_size)
+    x = rng.uniform(-0.05, 1.05, size=(n, config.dim)) * size
+    u = rng.normal(size=(n, config.dim))
+    v = rng.normal(size=(n, config.dim))
+    alive = rng.uniform(size=n) > 0.1
+    x[0], v[1, 0], u[2, -1], x[3] = np.nan, np.inf, np.nan, 1.2 * size
+    alive[:4] = True
+    return (*(jnp.asarray(a, dtype) for a in (x, u, v)), jnp.asarray(alive))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("response", ["reflect", "thesis"])
+def test_the_particle_move_kernel_computes_what_xla_computes(dim, dtype, response, rng):
+    """`collide.advance_and_collide_walls` (x + u dt on live particles, then the walls) by the
+    compiled kernel and by XLA: the same to float rounding (XLA fuses x + dt u into one
+    multiply-add, the kernel does not), NaN and inf where XLA has them."""
+    import dataclasses
+
+    from jaxflip import collide
+
+    native_config = dataclasses.replace(_config(dim), wall_response=response)
+    xla_config = dataclasses.replace(native_config, transfer_kernels="xla")
+    tolerance = 1e-6 if dtype == jnp.float32 else 1e-14
+
+    def move(config):
+        return jax.jit(lambda *a: collide.advance_and_collide_walls(*a, config))
+
+    scalars = tuple(jnp.asarray(s, dtype) for s in (0.05, 0.7, 0.2))  # dt, damping, friction
+    for n in (500, 70_000):  # one thread, two threads
+        x, u, v, alive = _crossing_particles(native_config, rng, n, dtype)
+        args = (x, u, v, alive, *scalars)
+        assert "JaxflipMoveParticles" in move(native_config).lower(*args).as_text()
+        ours, xla = move(native_config)(*args), move(xla_config)(*args)
+        low, high = collide.wall_bounds(native_config, dtype)
+        moved = np.asarray(jnp.where(alive[:, None], x + scalars[0] * u, x))
+        hit = np.asarray(alive) & np.any((moved < low) | (moved > high), axis=1)
+        assert 0.1 * n < np.sum(hit) < 0.9 * n  # many touch a wall, many do not
+        for a, b in zip(ours, xla, strict=True):
+            assert a.dtype == dtype and a.shape == b.shape
+            finite = np.isfinite(np.asarray(b))
+            np.testing.assert_array_equal(np.isfinite(np.asarray(a)), finite)
+            scale = float(np.max(np.abs(np.asarray(b)[finite])))
+            np.testing.assert_allclose(a, b, rtol=0, atol=tolerance * scale)
+        np.testing.assert_array_equal(ours[0][~np.asarray(alive)], x[~np.asarray(alive)])
+        inside = (np.asarray(ours[0]) >= low) & (np.asarray(ours[0]) <= high)
+        assert np.all(inside[np.asarray(alive)][4:])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_particle_move_kernel_has_the_xla_derivative(dim):
+    """Reverse and forward derivatives of the move and the walls through the kernel are
+    XLA's, and match central differences."""
+    import dataclasses
+
+    from jaxflip import collide
+
+    rng = np.random.default_rng(dim)
+    native_config = _config(dim)
+    xla_config = dataclasses.replace(native_config, transfer_kernels="xla")
+    x, u, v, alive = _crossing_particles(native_config, rng, 300, jnp.float64)
+    x, u, v = (a[4:] for a in (x, u, v))  # finite rows only
+    alive = alive[4:]
+    weights = jnp.asarray(rng.normal(size=(2, *x.shape)))
+
+    def loss(config):
+        def f(x, u, v, damping, friction):
+            x_new, v_new = collide.advance_and_collide_walls(
+                x, u, v, alive, 0.05, damping, friction, config
+            )
+            return jnp.sum(weights[0] * x_new) + jnp.sum(weights[1] * v_new**2)
+
+        return jax.jit(f)
+
+    args = (x, u, v, jnp.asarray(0.7), jnp.asarray(0.2))
+    ours_loss, xla_loss = loss(native_config), loss(xla_config)
+    np.testing.assert_allclose(ours_loss(*args), xla_loss(*args), rtol=1e-13)
+    ours = jax.grad(ours_loss, argnums=range(5))(*args)
+    xla = jax.grad(xla_loss, argnums=range(5))(*args)
+    for a, b in zip(ours, xla, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert float(ours[3]) != 0 and float(ours[4]) != 0  # damping and friction act
+    tangents = tuple(jnp.asarray(rng.normal(size=np.shape(a))) for a in args)
+    _, forward = jax.jvp(ours_loss, args, tangents)
+    _, forward_xla = jax.jvp(xla_loss, args, tangents)
+    np.testing.assert_allclose(forward, forward_xla, rtol=1e-12)
+    h = 1e-7
+    plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
+    minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
+    np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
+
+
+def test_the_particle_move_kernel_vmaps(rng):
+    from jaxflip import collide
+
+    config = _config(3)
+    batch = [_crossing_particles(config, rng, 200, jnp.float64) for _ in range(3)]
+    x, u, v, alive = (jnp.stack(parts) for parts in zip(*batch, strict=True))
+
+    def move(x, u, v, alive):
+        return collide.advance_and_collide_walls(x, u, v, alive, 0.05, 0.7, 0.2, config)
+
+    batched = jax.vmap(move)(x, u, v, alive)
+    for b in range(3):
+        for ours, one in zip(batched, move(x[b], u[b], v[b], alive[b]), strict=True):
+            np.testing.assert_array_equal(ours[b], one)

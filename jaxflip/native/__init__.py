@@ -1,6 +1,7 @@
-"""Compiled CPU kernels for the particle transfers and the pressure solve, with XLA's derivatives.
+"""Compiled CPU kernels for the particle transfers, the pressure solve and the particles'
+move, with XLA's derivatives.
 
-Two sources, built into one library:
+Three sources (and a shared header, `two_threads.h`), built into one library:
 
 - `hat_kernel.cc`, the hat-kernel transfers. XLA:CPU turns `grid.scatter` and `grid.gather`
   into 2^d scatter-add or gather loops that each re-read the stencil's index and weight
@@ -11,6 +12,9 @@ Two sources, built into one library:
   iteration of `projection.conjugate_gradient` around it. XLA runs the cycle as dozens of
   small loops per level, each a pass over memory; after the transfers it was more than half
   of the 3D step (performance.md, section 12).
+- `particle_kernel.cc`, the end of a substep's advection: x + u dt on the live particles,
+  then the wall collisions (`collide.advance_and_collide_walls`), one pass over the
+  particles where XLA made four to six (performance.md, section 20).
 
 How they are used:
 
@@ -28,6 +32,8 @@ How they are used:
   `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
   levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and
   forward mode solve one more system with the same operator, by the same kernel.
+- `move_particles(x, u, v, alive, ...)` is that move and the walls, with the derivative of
+  the XLA expression (the caller's `reference`), as for the transfers.
 - The library is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
   against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default `~/.cache/jaxflip`)
   for this CPU, keyed by a hash of the sources, the flags, the jaxlib version and the CPU's
@@ -59,10 +65,13 @@ import numpy as np
 from jaxflip import grid
 from jaxflip.config import Config
 
-# Compiled together into one library: the particle transfers and the multigrid V-cycle.
+# Compiled together into one library: the particle transfers, the multigrid V-cycle and the
+# particles' move with the wall collisions; HEADERS are included by them (and hashed too).
 SOURCES = tuple(
-    pathlib.Path(__file__).with_name(name) for name in ("hat_kernel.cc", "vcycle_kernel.cc")
+    pathlib.Path(__file__).with_name(name)
+    for name in ("hat_kernel.cc", "vcycle_kernel.cc", "particle_kernel.cc")
 )
+HEADERS = (pathlib.Path(__file__).with_name("two_threads.h"),)
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
 TUNED_FLAGS = ("-march=native",)
 TARGETS = {
@@ -71,12 +80,14 @@ TARGETS = {
         "gather": "JaxflipHatGatherF32",
         "vcycle": "JaxflipVCycleF32",
         "mgpcg": "JaxflipMGPCGF32",
+        "move": "JaxflipMoveParticlesF32",
     },
     np.dtype(np.float64): {
         "splat": "JaxflipHatSplatF64",
         "gather": "JaxflipHatGatherF64",
         "vcycle": "JaxflipVCycleF64",
         "mgpcg": "JaxflipMGPCGF64",
+        "move": "JaxflipMoveParticlesF64",
     },
 }
 MAX_CHANNELS = 4
@@ -124,7 +135,7 @@ def build(directory: pathlib.Path, compiler: str) -> pathlib.Path:
     attempts = []
     for flags in ((*FLAGS, *TUNED_FLAGS), FLAGS):
         key = hashlib.sha256()
-        sources = [source.read_bytes() for source in SOURCES]
+        sources = [source.read_bytes() for source in (*SOURCES, *HEADERS)]
         for part in (*sources, " ".join(flags), jaxlib.__version__, _cpu_signature()):
             key.update(part if isinstance(part, bytes) else part.encode())
         attempts.append((flags, directory / f"kernels-{key.hexdigest()[:16]}.so"))
@@ -449,3 +460,70 @@ def mgpcg(
         )
 
     return jax.lax.platform_dependent(b, *arrays, cpu=kernel, default=lambda b, *arrays: default(b))
+
+
+RESPONSES = {"reflect": 0, "thesis": 1}  # the wall responses; particle_kernel.cc's `Response`
+
+
+def move_particles(x, u, v, alive, dt, damping, friction, bounds, response: str, reference):
+    """The particles' move and wall collision, `reference(x, u, v, alive, dt, damping,
+    friction)`, by the compiled kernel (`particle_kernel.cc`) where it takes the call.
+
+    Args:
+      x: [N, d] positions [m]; u: [N, d] the velocity to move them with [m/s]; v: [N, d]
+        the velocities to respond [m/s]; alive: [N] bool; dt, damping, friction: [] scalars.
+      bounds: (low, high), d floats each [m]: the box particles are kept in, as the
+        reference computes it in x's dtype.
+      response: a wall response mode of `collide.collision_response` ("reflect", "thesis").
+      reference: the XLA expression, returning (x, v) [N, d] each; it is lowered where the
+        kernel does not run (Config.transfer_kernels == "xla", another platform, mixed
+        dtypes, no library) and gives the derivative everywhere.
+
+    Returns: (x, v), the positions and velocities after the move and the walls.
+    """
+    scalars = [jnp.asarray(s) for s in (dt, damping, friction)]
+    usable = (
+        x.dtype in TARGETS
+        and x.ndim == 2
+        and x.shape[1] in (2, 3)
+        and response in RESPONSES
+        and {a.dtype for a in (x, u, v, *scalars)} == {x.dtype}
+        and alive.dtype == jnp.bool_
+    )
+    if not usable:
+        return reference(x, u, v, alive, *scalars)
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return reference(x, u, v, alive, *scalars)
+    low, high = (tuple(float(b) for b in bound) for bound in bounds)
+    return _native_move(reference, (low, high, RESPONSES[response]), x, u, v, alive, *scalars)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _native_move(reference, attributes, x, u, v, alive, dt, damping, friction):
+    low, high, response = attributes
+    target = TARGETS[np.dtype(x.dtype)]["move"]
+
+    def kernel(*operands):
+        results = (jax.ShapeDtypeStruct(x.shape, x.dtype),) * 2
+        call = jax.ffi.ffi_call(target, results, vmap_method="sequential")
+        return tuple(
+            call(
+                *operands,
+                low=np.asarray(low, np.float64),
+                high=np.asarray(high, np.float64),
+                response=np.int64(response),
+            )
+        )
+
+    operands = (x, u, v, alive, dt, damping, friction)
+    return jax.lax.platform_dependent(*operands, cpu=kernel, default=reference)
+
+
+@_native_move.defjvp
+def _native_move_jvp(reference, attributes, primals, tangents):
+    # As for the transfers: the value from the kernel, the tangent from the XLA expression.
+    value = _native_move(reference, attributes, *primals)
+    _, tangent = jax.jvp(reference, primals, tangents)
+    return value, tangent

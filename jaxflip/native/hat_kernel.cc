@@ -14,11 +14,10 @@
 // equals d one-lattice calls bit for bit. Only values are computed here; jaxflip/native
 // gives the call the derivative of the pure-JAX reference.
 #include <cstdint>
-#include <system_error>
-#include <thread>
 #include <type_traits>
 #include <vector>
 
+#include "two_threads.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -123,29 +122,8 @@ inline void block_corners(const BlockAxes<T, D>& a, int count, const Lattices<T>
   }
 }
 
-constexpr int64_t kMinPointsPerThread = 32768;
-
-// Runs body(begin, end, part) over the points [0, points): all on this thread (part 0)
-// below ~64k points, where a thread start (~50 us) is not worth it, else the second half on
-// a second thread (part 1). Returns whether part 1 ran.
-template <typename Body>
-bool over_two_threads(int64_t points, Body&& body) {
-  if (points < 2 * kMinPointsPerThread) {
-    body(int64_t{0}, points, 0);
-    return false;
-  }
-  const int64_t half = points / 2;
-  std::thread worker;
-  try {
-    worker = std::thread([&] { body(half, points, 1); });
-  } catch (const std::system_error&) {  // no thread to be had: all points on this one
-    body(int64_t{0}, points, 0);
-    return false;
-  }
-  body(int64_t{0}, half, 0);
-  worker.join();
-  return true;
-}
+using jaxflip::kMinPointsPerThread;
+using jaxflip::over_two_threads;
 
 // Adds the points [begin, end) into `out[l]` ([nodes_l, C], already initialised), lattice l
 // taking channels values[p][l][0:C] of values [N, count, C]. C is a template argument so

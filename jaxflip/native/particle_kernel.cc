@@ -1,0 +1,193 @@
+// The particles' move through the advection velocity and their collision with the domain
+// walls, as one XLA FFI custom call for the CPU: jaxflip/collide.py's `advance_and_collide_walls`
+// (x <- x + dt u on live particles, then `collide_walls`) in one pass over the particles.
+// XLA:CPU ran that as four to six loops over the [N, d] arrays, each re-reading them, and
+// their reductions over the short axis d did not vectorise: ~3 ms at 201k particles in 3D
+// (experiments/results/performance.md, section 20).
+//
+// Per particle, in the order of operations of the XLA expression (with -ffp-contract=off,
+// so that no product is fused into an add):
+//   x' = alive ? x + dt u : x
+//   below_k = x'_k < low_k, above_k = x'_k > high_k; hit = alive and some below_k or above_k
+//   n_k = below_k - above_k, normalised (n = 0 when no wall is touched)
+//   v_out = hit ? response(v, n) : v,   x_out = hit ? min(max(x', low), high) : x'
+// with the wall response "reflect" or "thesis" of collide.collision_response. A NaN stays
+// a NaN (no comparison holds for it; min and max keep it, as jnp.clip does). Only values are
+// computed here; jaxflip/native gives the call the derivative of the pure-JAX reference.
+#include <cmath>
+#include <cstdint>
+
+#include "two_threads.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+enum Response : int64_t { kReflect = 0, kThesis = 1 };
+
+// a < b ? b : a and b < a ? b : a: a NaN in a is kept, as by jnp.maximum and jnp.minimum
+// with a finite bound b.
+template <typename T>
+inline T keep_nan_max(T a, T b) {
+  return a < b ? b : a;
+}
+
+template <typename T>
+inline T keep_nan_min(T a, T b) {
+  return b < a ? b : a;
+}
+
+// The response of a particle that touches a wall: v_out = response(v, n), x_out clipped.
+template <typename T, int D, Response R>
+inline void respond(const T* xp, const T* vp, T damping, T friction, const T* low,
+                    const T* high, T* x_out, T* v_out) {
+  T n[D];
+  T norm2 = T(0);
+  for (int k = 0; k < D; ++k) {
+    n[k] = static_cast<T>(xp[k] < low[k]) - static_cast<T>(xp[k] > high[k]);
+    norm2 = k == 0 ? n[k] * n[k] : norm2 + n[k] * n[k];
+  }
+  const T length = std::sqrt(norm2);  // norm2 >= 1: a wall is touched
+  for (int k = 0; k < D; ++k) n[k] = n[k] / length;
+
+  if (R == kThesis) {
+    T reversed[D];
+    T inward = T(0);
+    for (int k = 0; k < D; ++k) {
+      reversed[k] = -damping * vp[k];
+      inward = k == 0 ? reversed[k] * n[k] : inward + reversed[k] * n[k];
+    }
+    const T still_inward = keep_nan_min(inward, T(0));
+    for (int k = 0; k < D; ++k) v_out[k] = reversed[k] - still_inward * n[k];
+  } else {
+    T normal_speed = T(0);
+    for (int k = 0; k < D; ++k) {
+      normal_speed = k == 0 ? vp[k] * n[k] : normal_speed + vp[k] * n[k];
+    }
+    const T new_normal = normal_speed < T(0) ? -damping * normal_speed : normal_speed;
+    for (int k = 0; k < D; ++k) {
+      const T tangential = vp[k] - normal_speed * n[k];
+      v_out[k] = (T(1) - friction) * tangential + new_normal * n[k];
+    }
+  }
+  for (int k = 0; k < D; ++k) x_out[k] = keep_nan_min(keep_nan_max(xp[k], low[k]), high[k]);
+}
+
+// Most particles touch no wall: they keep v, and clipping leaves their x' as it is (a NaN
+// included), so only the few that touch one take the branch with the normal's square root.
+template <typename T, int D, Response R>
+void move_range(const T* __restrict x, const T* __restrict u, const T* __restrict v,
+                const bool* __restrict alive, int64_t begin, int64_t end, T dt, T damping,
+                T friction, const T* low, const T* high, T* __restrict x_out,
+                T* __restrict v_out) {
+  for (int64_t p = begin; p < end; ++p) {
+    const bool live = alive[p];
+    T xp[D];
+    bool touches = false;
+    for (int k = 0; k < D; ++k) {
+      const T moved = x[p * D + k] + dt * u[p * D + k];
+      xp[k] = live ? moved : x[p * D + k];
+      touches = touches || xp[k] < low[k] || xp[k] > high[k];
+    }
+    if (live && touches) {
+      respond<T, D, R>(xp, v + p * D, damping, friction, low, high, x_out + p * D,
+                       v_out + p * D);
+    } else {
+      for (int k = 0; k < D; ++k) {
+        x_out[p * D + k] = xp[k];
+        v_out[p * D + k] = v[p * D + k];
+      }
+    }
+  }
+}
+
+template <typename T, int D, Response R>
+void move_all(const T* x, const T* u, const T* v, const bool* alive, int64_t points, T dt,
+              T damping, T friction, const T* low, const T* high, T* x_out, T* v_out) {
+  jaxflip::over_two_threads(points, [&](int64_t begin, int64_t end, int) {
+    move_range<T, D, R>(x, u, v, alive, begin, end, dt, damping, friction, low, high, x_out,
+                        v_out);
+  });
+}
+
+template <ffi::DataType DT>
+ffi::Error move_call(ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
+                     ffi::Buffer<ffi::PRED> alive, ffi::Buffer<DT> dt, ffi::Buffer<DT> damping,
+                     ffi::Buffer<DT> friction, ffi::Result<ffi::Buffer<DT>> x_out,
+                     ffi::Result<ffi::Buffer<DT>> v_out, ffi::Span<const double> low,
+                     ffi::Span<const double> high, int64_t response) {
+  using T = ffi::NativeType<DT>;
+  const auto dims = x.dimensions();
+  if (dims.size() != 2 || (dims[1] != 2 && dims[1] != 3)) {
+    return ffi::Error::InvalidArgument("particle kernel: x must be [N, 2] or [N, 3]");
+  }
+  const int64_t points = dims[0];
+  const int dim = static_cast<int>(dims[1]);
+  for (const auto* other : {&u, &v}) {
+    const auto o = other->dimensions();
+    if (o.size() != 2 || o[0] != points || o[1] != dim) {
+      return ffi::Error::InvalidArgument("particle kernel: u and v must be shaped like x");
+    }
+  }
+  if (alive.dimensions().size() != 1 || alive.dimensions()[0] != points) {
+    return ffi::Error::InvalidArgument("particle kernel: alive must be [N]");
+  }
+  if (dt.element_count() != 1 || damping.element_count() != 1 ||
+      friction.element_count() != 1) {
+    return ffi::Error::InvalidArgument("particle kernel: dt, damping, friction are scalars");
+  }
+  if (static_cast<int>(low.size()) != dim || static_cast<int>(high.size()) != dim) {
+    return ffi::Error::InvalidArgument("particle kernel: low and high need d entries");
+  }
+  if (response != kReflect && response != kThesis) {
+    return ffi::Error::InvalidArgument("particle kernel: response is 0 (reflect) or 1 (thesis)");
+  }
+  T lo[3], hi[3];
+  for (int k = 0; k < dim; ++k) {
+    lo[k] = static_cast<T>(low[k]);
+    hi[k] = static_cast<T>(high[k]);
+  }
+  const T step = dt.typed_data()[0];
+  const T damp = damping.typed_data()[0];
+  const T fric = friction.typed_data()[0];
+  auto run = [&](auto d, auto r) {
+    move_all<T, decltype(d)::value, decltype(r)::value>(
+        x.typed_data(), u.typed_data(), v.typed_data(), alive.typed_data(), points, step,
+        damp, fric, lo, hi, x_out->typed_data(), v_out->typed_data());
+  };
+  auto for_dim = [&](auto d) {
+    if (response == kReflect) {
+      run(d, std::integral_constant<Response, kReflect>{});
+    } else {
+      run(d, std::integral_constant<Response, kThesis>{});
+    }
+  };
+  if (dim == 2) {
+    for_dim(std::integral_constant<int, 2>{});
+  } else {
+    for_dim(std::integral_constant<int, 3>{});
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXFLIP_MOVE(name, DT)                                        \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, move_call<DT>,                  \
+                                ffi::Ffi::Bind()                      \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()    \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Arg<ffi::Buffer<DT>>()           \
+                                    .Ret<ffi::Buffer<DT>>()           \
+                                    .Ret<ffi::Buffer<DT>>()           \
+                                    .Attr<ffi::Span<const double>>("low")  \
+                                    .Attr<ffi::Span<const double>>("high") \
+                                    .Attr<int64_t>("response"));
+
+JAXFLIP_MOVE(JaxflipMoveParticlesF32, ffi::F32)
+JAXFLIP_MOVE(JaxflipMoveParticlesF64, ffi::F64)
