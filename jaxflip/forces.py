@@ -51,10 +51,27 @@ def _group_weight_columns(colour: jnp.ndarray, params: Params) -> list:
         )
         for g in range(n_groups)
     ]
+    if n_groups == 2:
+        return _two_group_weights(logits[0] - logits[1])
     largest = lax.stop_gradient(functools.reduce(jnp.maximum, logits))
     exps = [jnp.exp(logit - largest) for logit in logits]
     total = functools.reduce(jnp.add, exps)
     return [e / total for e in exps]
+
+
+def _two_group_weights(gap: jnp.ndarray) -> list:
+    """[w_0, w_1] of two groups from the logit difference gap = l_0 - l_1 [N]: the softmax
+    with one exponential instead of two, e = exp(-|gap|) <= 1, so that neither overflows.
+
+    (Two groups, water and foam, is the thesis' set-up; the per-particle exponentials were
+    half of the accelerations' cost, ~1 ms per step at 201k particles.) |gap| is written as
+    a select, so the derivative at gap = 0 is the softmax's, 1/4, and not abs's 0.
+    """
+    ahead = gap >= 0
+    e = jnp.exp(jnp.where(ahead, -gap, gap))
+    larger = 1.0 / (1.0 + e)
+    smaller = e * larger
+    return [jnp.where(ahead, larger, smaller), jnp.where(ahead, smaller, larger)]
 
 
 def group_weights(colour: jnp.ndarray, params: Params) -> jnp.ndarray:

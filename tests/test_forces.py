@@ -180,3 +180,43 @@ def test_the_step_s_liveliness_finds_the_surface_only_when_on_and_keeps_its_grad
     d_explicit = jax.grad(lambda a: jnp.sum(explicit(a)[:, 1]))(zero)
     assert float(d_gated) != 0.0
     assert float(d_gated) == pytest.approx(float(d_explicit), rel=1e-12)
+
+
+def test_two_groups_take_the_softmax_with_one_exponential_and_its_derivative():
+    """With two groups the weights are the closed form of `_two_group_weights`: the softmax
+    of the two logits (checked against jax.nn.softmax) to rounding, including logit gaps
+    far past exp's range and a colour half-way between the groups (gap 0), and so is the
+    derivative with respect to every input there."""
+    params = make_params(2, group_sharpness=1e4)
+    water, foam = np.asarray(WATER_COLOUR), np.asarray(FOAM_COLOUR)
+    colour = jnp.asarray(
+        [water, foam, 0.5 * (water + foam), 0.49 * water + 0.51 * foam, [0.0, 0.0, 0.0]]
+    )
+
+    def softmax(colour, group_colour, sharpness):
+        d2 = jnp.sum((colour[:, None, :] - group_colour[None]) ** 2, axis=-1)
+        return jax.nn.softmax(-sharpness * d2, axis=1)
+
+    def ours(colour, group_colour, sharpness):
+        p = params.replace(group_colour=group_colour, group_sharpness=sharpness)
+        return forces.group_weights(colour, p)
+
+    args = (colour, params.group_colour, params.group_sharpness)
+    weights = ours(*args)
+    np.testing.assert_allclose(weights, softmax(*args), rtol=1e-13, atol=1e-300)
+    np.testing.assert_allclose(weights[2], [0.5, 0.5], rtol=1e-11)
+    assert float(weights[0, 1]) == 0.0 and float(weights[1, 0]) == 0.0  # gaps ~1e3
+    probe = jnp.asarray(np.random.default_rng(1).normal(size=weights.shape))
+    for argnum in range(3):
+        ours_grad = jax.grad(lambda *a: jnp.sum(probe * ours(*a)), argnums=argnum)(*args)
+        soft_grad = jax.grad(lambda *a: jnp.sum(probe * softmax(*a)), argnums=argnum)(*args)
+        assert np.all(np.isfinite(ours_grad))
+        np.testing.assert_allclose(ours_grad, soft_grad, rtol=1e-10, atol=1e-12)
+    # At a gap of exactly 0 the derivative is the softmax's (w_0 w_1 = 1/4 per unit gap):
+    # grey is as far from black as from white: d gap / d grey_c = -2 s, so d w_0 / d grey_c
+    # = -2 s / 4 = -1 at s = 2 (abs's derivative at 0 would have given 0).
+    black_white = jnp.asarray([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    grey = jnp.full((1, 3), 0.5)
+    np.testing.assert_array_equal(ours(grey, black_white, 2.0), [[0.5, 0.5]])
+    d_grey = jax.grad(lambda c: ours(c, black_white, 2.0)[0, 0])(grey)
+    np.testing.assert_allclose(d_grey, [[-1.0, -1.0, -1.0]], rtol=1e-15)
