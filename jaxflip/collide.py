@@ -125,10 +125,13 @@ def advance_and_collide_walls(
         moved = jnp.where(alive[:, None], x + dt * u, x)
         return collide_walls(moved, v, alive, damping, friction, config)
 
-    if config.transfer_kernels != "native":
-        return reference(x, u, v, alive, dt, damping, friction)
-    bounds = wall_bounds(config, x.dtype)
-    return native.move_particles(x, u, v, alive, dt, damping, friction, bounds, response, reference)
+    with jax.named_scope("advance_and_collide_walls"):
+        if config.transfer_kernels != "native":
+            return reference(x, u, v, alive, dt, damping, friction)
+        bounds = wall_bounds(config, x.dtype)
+        return native.move_particles(
+            x, u, v, alive, dt, damping, friction, bounds, response, reference
+        )
 
 
 def push_out(x: jnp.ndarray, alive: jnp.ndarray, colliders: tuple, margin) -> tuple:

@@ -106,7 +106,8 @@ def apply_acceleration(
     Args:
       v: [N, d] m/s; acceleration: [N, d] m/s^2; alive: [N] bool; dt: [] s.
     """
-    return jnp.where(alive[:, None], v + dt * acceleration, v)
+    with jax.named_scope("forces"):
+        return jnp.where(alive[:, None], v + dt * acceleration, v)
 
 
 def apply_forces(

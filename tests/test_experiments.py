@@ -113,3 +113,32 @@ def test_the_substep_schedule_comparison_writes_both_schedules(tmp_path):
     assert [row[2] for row in rows] == ["adaptive", "fixed"]
     assert rows[1][3] == "1.00"  # the fixed schedule: one substep per step
     assert all(float(row[4]) > 0 for row in rows)
+
+
+def test_operators_are_read_from_the_named_scopes_of_an_op_name():
+    import trace_step
+
+    assert trace_step.operator_of("jit(_traced_step)/while/body/p2g/cond/branch_0_fun/x") == "p2g"
+    assert trace_step.operator_of("jit(_traced_step)/forces/exp") == "forces"
+    assert trace_step.operator_of("jit(_traced_step)/while/body/jit(_where)/select_n") == ""
+    assert trace_step.operator_of("") == ""
+
+
+def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
+    """The traced step's thunks are found in the compiled HLO and attributed to operators:
+    the P2G kernel to p2g, the pressure solve to project, the extrapolation's fusions to
+    extrapolate."""
+    import trace_step
+
+    from jaxflip import native
+
+    result = trace_step.trace_case(2, 32, warm=2, steps=2)
+    groups = {(row["operator"], row["kind"]) for row in result["rows"]}
+    assert ("extrapolate", "xla") in groups
+    if native.available():
+        assert {("p2g", "kernel"), ("project", "kernel")} <= groups
+    assert all(row["ms"] >= 0 for row in result["rows"]) and result["wall_ms"] > 0
+    out = tmp_path / "trace.md"
+    assert trace_step.main(["--sizes", "2:16", "--steps", "2", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "## 2D 16x16" in text and "| extrapolate | xla | grid |" in text
