@@ -121,6 +121,18 @@ def test_a_nan_position_keeps_every_write_in_bounds(rng):
     np.testing.assert_allclose(float(jnp.sum(ours)), 100.0, rtol=1e-12)
 
 
+def _assert_forward_derivatives_agree(ours_loss, xla_loss, args, tangents, rtol):
+    """Forward mode through the kernel equals XLA's (to `rtol`), and is a derivative: central
+    differences along the tangent agree to 1e-6."""
+    _, forward = jax.jvp(ours_loss, args, tangents)
+    _, forward_xla = jax.jvp(xla_loss, args, tangents)
+    np.testing.assert_allclose(forward, forward_xla, rtol=rtol)
+    h = 1e-7
+    plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
+    minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
+    np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_native_transfer_derivatives_are_the_xla_derivatives(dim):
     """P2G, then G2P and the RK2 advection sample through the result: value, reverse and
@@ -162,14 +174,7 @@ def test_native_transfer_derivatives_are_the_xla_derivatives(dim):
         jnp.asarray(rng.normal(size=v.shape)),
         0.3,
     )
-    _, forward = jax.jvp(ours_loss, args, tangents)
-    _, forward_xla = jax.jvp(xla_loss, args, tangents)
-    np.testing.assert_allclose(forward, forward_xla, rtol=1e-10)
-    # And the derivative is a derivative: central differences along the tangent.
-    h = 1e-7
-    plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
-    minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
-    np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
+    _assert_forward_derivatives_agree(ours_loss, xla_loss, args, tangents, rtol=1e-10)
 
 
 def test_the_native_splat_vmaps(rng):
@@ -263,8 +268,9 @@ def _crossing_particles(config, rng, n, dtype):
 @pytest.mark.parametrize("response", ["reflect", "thesis"])
 def test_the_particle_move_kernel_computes_what_xla_computes(dim, dtype, response, rng):
     """`collide.advance_and_collide_walls` (x + u dt on live particles, then the walls) by the
-    compiled kernel and by XLA: the same to float rounding (XLA fuses x + dt u into one
-    multiply-add, the kernel does not), NaN and inf where XLA has them."""
+    compiled kernel and by XLA: the positions bit for bit (both round x + dt u once, as a
+    multiply-add), the velocities to float rounding (XLA's normal uses an approximate
+    reciprocal square root), NaN and inf where XLA has them."""
     import dataclasses
 
     from jaxflip import collide
@@ -286,6 +292,7 @@ def test_the_particle_move_kernel_computes_what_xla_computes(dim, dtype, respons
         moved = np.asarray(jnp.where(alive[:, None], x + scalars[0] * u, x))
         hit = np.asarray(alive) & np.any((moved < low) | (moved > high), axis=1)
         assert 0.1 * n < np.sum(hit) < 0.9 * n  # many touch a wall, many do not
+        np.testing.assert_array_equal(ours[0], xla[0])
         for a, b in zip(ours, xla, strict=True):
             assert a.dtype == dtype and a.shape == b.shape
             finite = np.isfinite(np.asarray(b))
@@ -331,13 +338,7 @@ def test_the_particle_move_kernel_has_the_xla_derivative(dim):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     assert float(ours[3]) != 0 and float(ours[4]) != 0  # damping and friction act
     tangents = tuple(jnp.asarray(rng.normal(size=np.shape(a))) for a in args)
-    _, forward = jax.jvp(ours_loss, args, tangents)
-    _, forward_xla = jax.jvp(xla_loss, args, tangents)
-    np.testing.assert_allclose(forward, forward_xla, rtol=1e-12)
-    h = 1e-7
-    plus = ours_loss(*(a + h * t for a, t in zip(args, tangents, strict=True)))
-    minus = ours_loss(*(a - h * t for a, t in zip(args, tangents, strict=True)))
-    np.testing.assert_allclose((plus - minus) / (2 * h), forward, rtol=1e-6)
+    _assert_forward_derivatives_agree(ours_loss, xla_loss, args, tangents, rtol=1e-12)
 
 
 def test_the_particle_move_kernel_vmaps(rng):

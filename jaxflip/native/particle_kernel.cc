@@ -1,19 +1,23 @@
 // The particles' move through the advection velocity and their collision with the domain
-// walls, as one XLA FFI custom call for the CPU: jaxflip/collide.py's `advance_and_collide_walls`
-// (x <- x + dt u on live particles, then `collide_walls`) in one pass over the particles.
-// XLA:CPU ran that as four to six loops over the [N, d] arrays, each re-reading them, and
-// their reductions over the short axis d did not vectorise: ~3 ms at 201k particles in 3D
-// (experiments/results/performance.md, section 20).
+// walls as one XLA FFI custom call for the CPU: jaxflip/collide.py's
+// `advance_and_collide_walls` (x <- x + dt u on live particles, then `collide_walls`) in one
+// pass over the particles. XLA:CPU ran that as four to six loops over the [N, d] arrays,
+// each re-reading them, and their reductions over the short axis d did not vectorise:
+// ~3 ms at 201k particles in 3D (experiments/results/performance.md, section 20).
 //
-// Per particle, in the order of operations of the XLA expression (with -ffp-contract=off,
-// so that no product is fused into an add):
+// Per particle, the operations of the XLA expression:
 //   x' = alive ? x + dt u : x
 //   below_k = x'_k < low_k, above_k = x'_k > high_k; hit = alive and some below_k or above_k
 //   n_k = below_k - above_k, normalised (n = 0 when no wall is touched)
 //   v_out = hit ? response(v, n) : v,   x_out = hit ? min(max(x', low), high) : x'
 // with the wall response "reflect" or "thesis" of collide.collision_response. A NaN stays
-// a NaN (no comparison holds for it; min and max keep it, as jnp.clip does). Only values are
-// computed here; jaxflip/native gives the call the derivative of the pure-JAX reference.
+// a NaN (no comparison holds for it; min and max keep it, as jnp.clip does). XLA:CPU
+// contracts a * b + c into one multiply-add on a CPU with FMA instructions; so does
+// `mul_add` here (the library is otherwise built with -ffp-contract=off), which makes the
+// positions XLA's bit for bit. The velocities of particles that touch a wall agree to float
+// rounding: XLA normalises the normal with the CPU's approximate reciprocal square root and
+// two Newton steps, this kernel with a square root and a division. Only values are computed
+// here; jaxflip/native gives the call the derivative of the pure-JAX reference.
 #include <cmath>
 #include <cstdint>
 
@@ -38,6 +42,17 @@ inline T keep_nan_min(T a, T b) {
   return b < a ? b : a;
 }
 
+// a * b + c, rounded once where XLA:CPU would contract it into a multiply-add (a CPU with
+// FMA instructions), else rounded twice, as XLA does there.
+template <typename T>
+inline T mul_add(T a, T b, T c) {
+#if defined(__FMA__) || defined(__aarch64__)
+  return std::fma(a, b, c);
+#else
+  return a * b + c;
+#endif
+}
+
 // The response of a particle that touches a wall: v_out = response(v, n), x_out clipped.
 template <typename T, int D, Response R>
 inline void respond(const T* xp, const T* vp, T damping, T friction, const T* low,
@@ -56,19 +71,19 @@ inline void respond(const T* xp, const T* vp, T damping, T friction, const T* lo
     T inward = T(0);
     for (int k = 0; k < D; ++k) {
       reversed[k] = -damping * vp[k];
-      inward = k == 0 ? reversed[k] * n[k] : inward + reversed[k] * n[k];
+      inward = k == 0 ? reversed[k] * n[k] : mul_add(reversed[k], n[k], inward);
     }
     const T still_inward = keep_nan_min(inward, T(0));
-    for (int k = 0; k < D; ++k) v_out[k] = reversed[k] - still_inward * n[k];
+    for (int k = 0; k < D; ++k) v_out[k] = mul_add(-still_inward, n[k], reversed[k]);
   } else {
     T normal_speed = T(0);
     for (int k = 0; k < D; ++k) {
-      normal_speed = k == 0 ? vp[k] * n[k] : normal_speed + vp[k] * n[k];
+      normal_speed = k == 0 ? vp[k] * n[k] : mul_add(vp[k], n[k], normal_speed);
     }
     const T new_normal = normal_speed < T(0) ? -damping * normal_speed : normal_speed;
     for (int k = 0; k < D; ++k) {
-      const T tangential = vp[k] - normal_speed * n[k];
-      v_out[k] = (T(1) - friction) * tangential + new_normal * n[k];
+      const T tangential = mul_add(-normal_speed, n[k], vp[k]);
+      v_out[k] = mul_add(T(1) - friction, tangential, new_normal * n[k]);
     }
   }
   for (int k = 0; k < D; ++k) x_out[k] = keep_nan_min(keep_nan_max(xp[k], low[k]), high[k]);
@@ -86,7 +101,7 @@ void move_range(const T* __restrict x, const T* __restrict u, const T* __restric
     T xp[D];
     bool touches = false;
     for (int k = 0; k < D; ++k) {
-      const T moved = x[p * D + k] + dt * u[p * D + k];
+      const T moved = mul_add(dt, u[p * D + k], x[p * D + k]);
       xp[k] = live ? moved : x[p * D + k];
       touches = touches || xp[k] < low[k] || xp[k] > high[k];
     }
@@ -173,20 +188,20 @@ ffi::Error move_call(ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
 
 }  // namespace
 
-#define JAXFLIP_MOVE(name, DT)                                        \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, move_call<DT>,                  \
-                                ffi::Ffi::Bind()                      \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Arg<ffi::Buffer<ffi::PRED>>()    \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Arg<ffi::Buffer<DT>>()           \
-                                    .Ret<ffi::Buffer<DT>>()           \
-                                    .Ret<ffi::Buffer<DT>>()           \
-                                    .Attr<ffi::Span<const double>>("low")  \
-                                    .Attr<ffi::Span<const double>>("high") \
+#define JAXFLIP_MOVE(name, DT)                                              \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, move_call<DT>,                        \
+                                ffi::Ffi::Bind()                            \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()          \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Ret<ffi::Buffer<DT>>()                 \
+                                    .Ret<ffi::Buffer<DT>>()                 \
+                                    .Attr<ffi::Span<const double>>("low")   \
+                                    .Attr<ffi::Span<const double>>("high")  \
                                     .Attr<int64_t>("response"));
 
 JAXFLIP_MOVE(JaxflipMoveParticlesF32, ffi::F32)
