@@ -96,13 +96,16 @@ def profile_case(dim: int, resolution: int, preconditioner: str, warm: int, repe
         (
             "forces (groups + liveliness)",
             jit(
-                lambda v, x, a, t: forces.apply_liveliness(
+                lambda v, x, a, t: forces.apply_surface_liveliness(
                     forces.apply_forces(v, colour, a, params, dt),
                     x,
-                    forces.surface_particles(x, a, fluid, solid, config),
+                    a,
+                    fluid,
+                    solid,
                     t,
                     params,
                     dt,
+                    config,
                 )
             ),
             (v, x, alive, t),
