@@ -154,10 +154,14 @@ def substep_count(state: State, params: Params, config: Config) -> jnp.ndarray:
     """[] int32 substeps needed so no particle crosses more than `cfl` cells per substep.
 
     Uses the fastest live particle plus what gravity and the group accelerations can add
-    within dt; clamped to [substeps, max_substeps]. Carries no gradient.
+    within dt; clamped to [substeps, max_substeps]. Carries no gradient. A particle whose
+    speed is not finite is left out: the step dismisses it, and its NaN would otherwise
+    make the count 0 substeps, a step that silently does nothing.
     """
     v = lax.stop_gradient(state.v)
-    speed2 = jnp.max(jnp.where(state.alive, rows.row_norm2(v), 0.0))
+    particle_speed2 = rows.row_norm2(v)
+    counted = state.alive & jnp.isfinite(particle_speed2)
+    speed2 = jnp.max(jnp.where(counted, particle_speed2, 0.0))
     gravity = lax.stop_gradient(params.gravity)
     group_accel = lax.stop_gradient(params.group_accel)
     accel = jnp.linalg.norm(gravity) + jnp.max(jnp.linalg.norm(group_accel, axis=1))

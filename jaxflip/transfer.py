@@ -35,7 +35,8 @@ def p2g(
     """Particles to MAC face velocities.
 
     Args:
-      x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool (dead weigh 0).
+      x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool. Dead
+        particles, and live ones with a non-finite x or v, add nothing.
       affine: optional [N, d, d] APIC matrices [1/s]; node i then receives
         v_a + affine[a] . (x_i - x_p) for component a.
 
@@ -45,24 +46,30 @@ def p2g(
       valid: tuple of d bool face arrays, True where the particle weight is positive.
     """
     with jax.named_scope("p2g"):
-        mass = alive.astype(x.dtype)
+        # Only live particles with a finite x and v splat: a dismissed particle keeps its
+        # last values, which may be the NaN it was dismissed for (and 0 * NaN is NaN).
         if affine is None:
             # All d face lattices in one pass over the particles: per axis a, the momentum
-            # mass * v_a and the weight mass.
-            values = jnp.stack([mass[:, None] * v, jnp.broadcast_to(mass[:, None], v.shape)], 2)
-            splats = native.splat_faces(x, values, config)
+            # v_a and the weight 1 of each such particle.
+            splats = native.splat_face_velocity(x, v, alive, config)
+        else:
+            keep = native.contributes(x, v, alive)
+            mass = keep.astype(x.dtype)
+            x_kept = jnp.where(keep[:, None], x, jnp.asarray(config.origin, x.dtype))
+            v_kept = jnp.where(keep[:, None], v, 0.0)
+            affine_kept = jnp.where(keep[:, None, None], affine, 0.0)
         u, valid = [], []
         for axis in range(config.dim):
             lattice = grid.face_shape(config.shape, axis)
             if affine is None:
                 splat = splats[axis]
             else:
-                stencil = grid.face_stencil(x, config, axis)
+                stencil = grid.face_stencil(x_kept, config, axis)
                 contributions = tuple(
                     (w * mass)[:, None]
                     * jnp.stack(
                         [
-                            v[:, axis] + rows.row_dot(affine[:, axis, :], offset),
+                            v_kept[:, axis] + rows.row_dot(affine_kept[:, axis, :], offset),
                             jnp.ones_like(mass),
                         ],
                         axis=1,
@@ -106,23 +113,10 @@ def g2p(
       u_pic: [N, d] the projected grid velocity at the particles, u_new(x_p).
     """
     with jax.named_scope("g2p"):
-        if config.transfer_kernels == "native":
-            # One pass over the points for all axes: the new velocity and its change as the
-            # two channels of each face field (for XLA's gather two 1D fields measured faster).
-            fields = [
-                jnp.stack([new.reshape(-1), (new - old).reshape(-1)], axis=1)
-                for new, old in zip(u_new, u_old, strict=True)
-            ]
-            sampled = native.interpolate_faces(x, fields, config)
-            u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
-        else:
-            pic, change = [], []
-            for axis in range(config.dim):
-                stencil = grid.face_stencil(x, config, axis)
-                pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
-                change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
-            u_pic = jnp.stack(pic, axis=1)
-            v_flip = v + jnp.stack(change, axis=1)
+        # One pass over the points for all axes, the new velocity and its change sampled
+        # together (the kernel reads u_new and u_old as they are; XLA gathers 1D fields).
+        sampled = native.interpolate_face_change(x, u_new, u_old, config)
+        u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
         return jnp.where(alive[:, None], v_new, v), u_pic
 

@@ -214,3 +214,53 @@ def test_the_liveliness_force_stirs_a_tank_at_rest():
     assert np.all(np.isfinite(np.asarray(final.x)))
     assert 0.05 < _speeds(frames).max() < 2.0  # moving, far from exploding
     assert int(final.n_alive) == scene.n_particles
+
+
+def _with_non_finite(state, live_nan: int, dead_nan: int):
+    """`state` with particle `live_nan` alive holding a NaN velocity and `dead_nan` dead
+    holding NaN and inf, as a dismissed particle keeps the values it was dismissed for."""
+    x = state.x.at[dead_nan].set(jnp.inf)
+    v = state.v.at[live_nan].set(jnp.nan).at[dead_nan].set(jnp.nan)
+    return state.replace(x=x, v=v, alive=state.alive.at[dead_nan].set(False))
+
+
+@pytest.mark.parametrize(
+    "dim, options",
+    [(2, {}), (2, {"transfer_kernels": "xla"}), (2, {"transfer": "apic"}), (3, {})],
+)
+def test_particles_holding_nan_are_dismissed_without_spreading_it(dim, options):
+    """A live particle with a NaN velocity (an imported state, say) and a dead one holding
+    NaN and inf must not reach the grid: the other particles move exactly as they would
+    with both particles dead and finite, the NaN one is dismissed, and the adaptive
+    substep count still takes its substeps (a NaN speed made it 0: a step doing nothing)."""
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 8, **options)
+    step = jaxflip.make_step(scene.config)
+    state = step(scene.state, scene.params)
+    inside = np.flatnonzero(np.asarray(state.alive))
+    # Particles deep inside the column: their cells hold fluid either way.
+    centre = np.asarray(state.x)[inside].mean(axis=0)
+    order = inside[np.argsort(np.linalg.norm(np.asarray(state.x)[inside] - centre, axis=1))]
+    live_nan, dead_nan = int(order[0]), int(order[1])
+
+    poisoned = step(_with_non_finite(state, live_nan, dead_nan), scene.params)
+    both_dead = state.replace(alive=state.alive.at[live_nan].set(False).at[dead_nan].set(False))
+    reference = step(both_dead, scene.params)
+
+    assert int(poisoned.stats.substeps) >= 1
+    alive = np.asarray(poisoned.alive)
+    assert not alive[dead_nan]
+    if scene.config.transfer == "apic":
+        # APIC takes the particle's velocity from the grid alone: the NaN is replaced.
+        assert alive[live_nan] and np.all(np.isfinite(np.asarray(poisoned.v)[live_nan]))
+    else:
+        assert not alive[live_nan]
+    others = np.ones(alive.shape, bool)
+    others[[live_nan, dead_nan]] = False
+    np.testing.assert_array_equal(alive[others], np.asarray(reference.alive)[others])
+    for name in ("x", "v"):
+        ours = np.asarray(getattr(poisoned, name))[others]
+        assert np.all(np.isfinite(ours[alive[others]])), name
+        np.testing.assert_array_equal(ours, np.asarray(getattr(reference, name))[others])
+    # And the next step too: the dismissed particle keeps its NaN and stays harmless.
+    again = step(poisoned, scene.params)
+    assert np.all(np.isfinite(np.asarray(again.v)[np.asarray(again.alive)]))

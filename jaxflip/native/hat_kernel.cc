@@ -11,8 +11,11 @@
 //   b_k = min(floor(s_k), n_k - 2),  f_k = s_k - b_k,
 // and corner c (bit k set: the upper node along k) has weight prod_k (c_k ? f_k : 1 - f_k).
 // Each node or point sums its terms in the order the one-lattice call does, so the MAC call
-// equals d one-lattice calls bit for bit. Only values are computed here; jaxflip/native
-// gives the call the derivative of the pure-JAX reference.
+// equals d one-lattice calls bit for bit. P2G's and G2P's calls take their operators' own
+// arrays: the splat of the live particles' velocities (`LiveVelocity`), and the sample of
+// a projected field with its change since P2G (`gather_change_rows`). Only values are
+// computed here; jaxflip/native gives the call the derivative of the pure-JAX reference.
+#include <cmath>
 #include <cstdint>
 #include <type_traits>
 #include <vector>
@@ -125,21 +128,62 @@ inline void block_corners(const BlockAxes<T, D>& a, int count, const Lattices<T>
 using jaxflip::kMinPointsPerThread;
 using jaxflip::over_two_threads;
 
+// What a point splats: `keep` marks the points of a block that contribute, `load` gives
+// point p's C channels for lattice l.
+//
+// RowValues: values [N, count, C], lattice l taking values[p][l][0:C], every point.
+template <typename T, int C>
+struct RowValues {
+  const T* values;
+  int64_t row;  // count * C
+  inline void keep(int64_t, int count, bool* keep) const {
+    for (int p = 0; p < count; ++p) keep[p] = true;
+  }
+  inline void load(int64_t p, int l, T* v) const {
+    const T* r = values + p * row + l * C;
+    for (int j = 0; j < C; ++j) v[j] = r[j];
+  }
+};
+
+// LiveVelocity: P2G's (momentum, weight) = (v[p][l], 1) of velocities v [N, count], from
+// the live points whose position and velocity are finite only. A point that is not live
+// adds nothing, whatever it holds: XLA's mass * v would spread a NaN or inf there (0 * NaN).
+template <typename T, int D>
+struct LiveVelocity {
+  const T* x;
+  const T* v;
+  const bool* alive;
+  int count;  // lattices = velocity components
+  inline void keep(int64_t first, int points, bool* keep) const {
+    for (int p = 0; p < points; ++p) {
+      const int64_t q = first + p;
+      bool finite = alive[q];
+      for (int k = 0; k < D; ++k) finite = finite && std::isfinite(x[q * D + k]);
+      for (int k = 0; k < count; ++k) finite = finite && std::isfinite(v[q * count + k]);
+      keep[p] = finite;
+    }
+  }
+  inline void load(int64_t p, int l, T* out) const {
+    out[0] = v[p * count + l];
+    out[1] = T(1);
+  }
+};
+
 // Adds the points [begin, end) into `out[l]` ([nodes_l, C], already initialised), lattice l
-// taking channels values[p][l][0:C] of values [N, count, C]. C is a template argument so
-// that a point's values stay in registers. Each node receives its points in point order,
-// whatever the number of lattices. Widens [low[l], high[l]] to the nodes written, where
-// given.
-template <typename T, int D, int C>
-void splat_range(const T* __restrict x, const T* __restrict values, int64_t begin,
-                 int64_t end, const T* origin, T dx, const Lattices<T>& lats,
-                 T* const* out, int64_t* low, int64_t* high) {
+// taking the channels `source` loads (above). C is a template argument so that a point's
+// values stay in registers. Each node receives its points in point order, whatever the
+// number of lattices. Widens [low[l], high[l]] to the nodes written, where given.
+template <typename T, int D, int C, typename Source>
+void splat_range(const T* __restrict x, const Source& source, int64_t begin, int64_t end,
+                 const T* origin, T dx, const Lattices<T>& lats, T* const* out, int64_t* low,
+                 int64_t* high) {
   Block<T, D> st;
   BlockAxes<T, D> axes;
-  const int64_t row = static_cast<int64_t>(lats.count) * C;
+  bool keep[kBlock];
   for (int64_t first = begin; first < end; first += kBlock) {
     const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
     block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
+    source.keep(first, count, keep);
     for (int l = 0; l < lats.count; ++l) {
       block_corners<T, D>(axes, count, lats, l, &st);
       if (low != nullptr) {  // corner 0 is a point's lowest node, the last corner its highest
@@ -151,7 +195,9 @@ void splat_range(const T* __restrict x, const T* __restrict values, int64_t begi
       }
       T* __restrict target = out[l];
       for (int p = 0; p < count; ++p) {
-        const T* v = values + (first + p) * row + l * C;
+        if (!keep[p]) continue;
+        T v[C];
+        source.load(first + p, l, v);
         // Corners 2m and 2m + 1 are neighbouring nodes along the last axis (stride 1), so
         // their 2C channels are contiguous: one vector read-modify-write per pair.
         for (int m = 0; m < (1 << (D - 1)); ++m) {
@@ -177,8 +223,8 @@ std::vector<T>& second_buffer(int l) {
 
 // Large inputs: the two halves of the points go to two threads and two sets of buffers,
 // summed at the end (the scatter's read-modify-writes would race in one buffer).
-template <typename T, int D, int C>
-void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T dx,
+template <typename T, int D, int C, typename Source>
+void splat_rows(const T* x, const Source& source, int64_t points, const T* origin, T dx,
                 const Lattices<T>& lats, T* const* out) {
   T* second[3];
   int64_t low[3], high[3];  // the nodes the second part writes
@@ -195,9 +241,9 @@ void splat_rows(const T* x, const T* values, int64_t points, const T* origin, T 
   }
   const bool split = over_two_threads(points, [&](int64_t begin, int64_t end, int part) {
     if (part == 0) {
-      splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, out, nullptr, nullptr);
+      splat_range<T, D, C>(x, source, begin, end, origin, dx, lats, out, nullptr, nullptr);
     } else {
-      splat_range<T, D, C>(x, values, begin, end, origin, dx, lats, second, low, high);
+      splat_range<T, D, C>(x, source, begin, end, origin, dx, lats, second, low, high);
     }
   });
   if (!split) return;
@@ -242,6 +288,42 @@ void gather_rows(const T* x, const T* const* fields, int64_t points, const T* or
       }
     }
   });
+}
+
+// G2P's two samples: the fields new_l and their change new_l - old_l are interleaved
+// into a [nodes_l, 2] scratch, and `gather_rows` samples it: out[p][0][l] = sum_c w_pc
+// new_l[node_pc], out[p][1][l] = sum_c w_pc (new_l - old_l)[node_pc] (out [N, 2, count]).
+// That is the stacked field XLA would write, bit for bit; sampling two separate arrays
+// instead, each corner's pair of nodes takes two cache lines where the stack takes one, and
+// at 3D 64^3 that cost more than the stacking (performance.md, section 22). The scratch is
+// kept per calling thread and lattice, so a call allocates nothing after the first.
+template <typename T>
+std::vector<T>& change_scratch(int l) {
+  thread_local std::vector<T> scratch[3];
+  return scratch[l];
+}
+
+template <typename T, int D>
+void gather_change_rows(const T* x, const T* const* news, const T* const* olds,
+                        int64_t points, const T* origin, T dx, const Lattices<T>& lats,
+                        T* out) {
+  const T* stacked[3];
+  for (int l = 0; l < lats.count; ++l) {
+    const int64_t nodes = lats.lat[l].nodes;
+    std::vector<T>& scratch = change_scratch<T>(l);
+    if (scratch.size() < static_cast<size_t>(2 * nodes)) scratch.resize(2 * nodes);
+    T* __restrict target = scratch.data();
+    const T* __restrict now = news[l];
+    const T* __restrict before = olds[l];
+    over_two_threads(nodes, [&](int64_t begin, int64_t end, int) {
+      for (int64_t i = begin; i < end; ++i) {
+        target[2 * i] = now[i];
+        target[2 * i + 1] = now[i] - before[i];
+      }
+    });
+    stacked[l] = target;
+  }
+  gather_rows<T, D, 2>(x, stacked, points, origin, dx, lats, out);
 }
 
 // Dispatch on the dimension and the channel count, which the loops take as template
@@ -372,8 +454,10 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
     out[l] = (*result)->typed_data();
   }
   return with_sizes(dim, channels, [&](auto d, auto c) {
-    splat_rows<T, decltype(d)::value, decltype(c)::value>(
-        x.typed_data(), values.typed_data(), points, o, static_cast<T>(dx), lats, out);
+    constexpr int C = decltype(c)::value;
+    const RowValues<T, C> source{values.typed_data(), static_cast<int64_t>(count) * C};
+    splat_rows<T, decltype(d)::value, C>(x.typed_data(), source, points, o,
+                                         static_cast<T>(dx), lats, out);
   });
 }
 
@@ -420,6 +504,103 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
   });
 }
 
+// P2G's splat of the live points' velocities v [N, count] onto `count` lattices (the d
+// face lattices): lattice l gets (sum_p w v[p][l], sum_p w) as [nodes_l, 2] (`LiveVelocity`).
+template <ffi::DataType DT>
+ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                               ffi::Buffer<ffi::PRED> alive, ffi::RemainingRets outs,
+                               ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
+                               ffi::Span<const double> offset, double dx) {
+  using T = ffi::NativeType<DT>;
+  const int count = static_cast<int>(outs.size());
+  T o[3];
+  Lattices<T> lats;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+      error.failure()) {
+    return error;
+  }
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
+  const auto v_dims = v.dimensions();
+  if (v_dims.size() != 2 || v_dims[0] != points || v_dims[1] != count) {
+    return ffi::Error::InvalidArgument("hat kernel: v must be [N, lattices]");
+  }
+  if (alive.dimensions().size() != 1 || alive.dimensions()[0] != points) {
+    return ffi::Error::InvalidArgument("hat kernel: alive must be [N]");
+  }
+  T* out[3];
+  for (int l = 0; l < count; ++l) {
+    auto result = outs.get<ffi::Buffer<DT>>(l);
+    if (!result.has_value()) return ffi::Error::InvalidArgument("hat kernel: result type");
+    const auto o_dims = (*result)->dimensions();
+    if (o_dims.size() != 2 || o_dims[0] != lats.lat[l].nodes || o_dims[1] != 2) {
+      return ffi::Error::InvalidArgument("hat kernel: a result is not [nodes, 2]");
+    }
+    out[l] = (*result)->typed_data();
+  }
+  auto run = [&](auto d) {
+    constexpr int D = decltype(d)::value;
+    const LiveVelocity<T, D> source{x.typed_data(), v.typed_data(), alive.typed_data(), count};
+    splat_rows<T, D, 2>(x.typed_data(), source, points, o, static_cast<T>(dx), lats, out);
+  };
+  if (dim == 2) {
+    run(std::integral_constant<int, 2>{});
+  } else {
+    run(std::integral_constant<int, 3>{});
+  }
+  return ffi::Error::Success();
+}
+
+// G2P's interpolation of `count` projected fields and their change since P2G: the fields
+// (`RemainingArgs`) are new_0, old_0, new_1, old_1, ..., each with nodes_l elements, and
+// the result is [N, 2, count] (`gather_change_rows`).
+template <ffi::DataType DT>
+ffi::Error gather_change_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
+                              ffi::Result<ffi::Buffer<DT>> out,
+                              ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
+                              ffi::Span<const double> offset, double dx) {
+  using T = ffi::NativeType<DT>;
+  if (fields.size() % 2 != 0) {
+    return ffi::Error::InvalidArgument("hat kernel: fields come in (new, old) pairs");
+  }
+  const int count = static_cast<int>(fields.size() / 2);
+  T o[3];
+  Lattices<T> lats;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+      error.failure()) {
+    return error;
+  }
+  const int dim = static_cast<int>(x.dimensions()[1]);
+  const int64_t points = x.dimensions()[0];
+  const T* data[6];
+  for (int f = 0; f < 2 * count; ++f) {
+    auto field = fields.get<ffi::Buffer<DT>>(f);
+    if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
+    if (static_cast<int64_t>(field->element_count()) != lats.lat[f / 2].nodes) {
+      return ffi::Error::InvalidArgument("hat kernel: a field's size is not its nodes");
+    }
+    data[f] = field->typed_data();
+  }
+  const T* news[3];
+  const T* olds[3];
+  for (int l = 0; l < count; ++l) {
+    news[l] = data[2 * l];
+    olds[l] = data[2 * l + 1];
+  }
+  const auto o_dims = out->dimensions();
+  if (o_dims.size() != 3 || o_dims[0] != points || o_dims[1] != 2 || o_dims[2] != count) {
+    return ffi::Error::InvalidArgument("hat kernel: result must be [N, 2, lattices]");
+  }
+  if (dim == 2) {
+    gather_change_rows<T, 2>(x.typed_data(), news, olds, points, o, static_cast<T>(dx), lats,
+                             out->typed_data());
+  } else {
+    gather_change_rows<T, 3>(x.typed_data(), news, olds, points, o, static_cast<T>(dx), lats,
+                             out->typed_data());
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // One handler per operation and precision. The lattice attributes hold one row of d entries
@@ -447,3 +628,22 @@ JAXFLIP_HAT_SPLAT(JaxflipHatSplatF32, ffi::F32)
 JAXFLIP_HAT_SPLAT(JaxflipHatSplatF64, ffi::F64)
 JAXFLIP_HAT_GATHER(JaxflipHatGatherF32, ffi::F32)
 JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
+
+#define JAXFLIP_HAT_SPLAT_VELOCITY(name, DT)                                          \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_velocity_call<DT>,                        \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()                    \
+                                    .RemainingRets() JAXFLIP_HAT_ATTRS);
+#define JAXFLIP_HAT_GATHER_CHANGE(name, DT)                                           \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_change_call<DT>,                         \
+                                ffi::Ffi::Bind()                                      \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
+
+JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF32, ffi::F32)
+JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF64, ffi::F64)
+JAXFLIP_HAT_GATHER_CHANGE(JaxflipHatGatherChangeF32, ffi::F32)
+JAXFLIP_HAT_GATHER_CHANGE(JaxflipHatGatherChangeF64, ffi::F64)
