@@ -420,6 +420,22 @@ ffi::Error read_geometry(const Dims& x_dims, int count, ffi::Span<const int64_t>
   return read_lattices(static_cast<int>(x_dims[1]), count, shape, offset, lats);
 }
 
+// A splat's results, one [nodes_l, C] array per lattice, into out[l].
+template <ffi::DataType DT>
+ffi::Error read_results(ffi::RemainingRets& outs, const Lattices<ffi::NativeType<DT>>& lats,
+                        int64_t channels, ffi::NativeType<DT>** out) {
+  for (int l = 0; l < lats.count; ++l) {
+    auto result = outs.get<ffi::Buffer<DT>>(l);
+    if (!result.has_value()) return ffi::Error::InvalidArgument("hat kernel: result type");
+    const auto o_dims = (*result)->dimensions();
+    if (o_dims.size() != 2 || o_dims[0] != lats.lat[l].nodes || o_dims[1] != channels) {
+      return ffi::Error::InvalidArgument("hat kernel: a result is not [nodes, C]");
+    }
+    out[l] = (*result)->typed_data();
+  }
+  return ffi::Error::Success();
+}
+
 // Splat of values [N, C] onto one lattice ([nodes, C]), or, with `count` lattices
 // (`RemainingRets`, one per lattice), of values [N, count, C] onto lattice l's [nodes_l, C].
 template <ffi::DataType DT>
@@ -444,15 +460,7 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
   const int64_t channels = v_dims[v_dims.size() - 1];
   if (v_dims[0] != points) return ffi::Error::InvalidArgument("hat kernel: values rows != N");
   T* out[3];
-  for (int l = 0; l < count; ++l) {
-    auto result = outs.get<ffi::Buffer<DT>>(l);
-    if (!result.has_value()) return ffi::Error::InvalidArgument("hat kernel: result type");
-    const auto o_dims = (*result)->dimensions();
-    if (o_dims.size() != 2 || o_dims[0] != lats.lat[l].nodes || o_dims[1] != channels) {
-      return ffi::Error::InvalidArgument("hat kernel: a result is not [nodes, C]");
-    }
-    out[l] = (*result)->typed_data();
-  }
+  if (auto error = read_results<DT>(outs, lats, channels, out); error.failure()) return error;
   return with_sizes(dim, channels, [&](auto d, auto c) {
     constexpr int C = decltype(c)::value;
     const RowValues<T, C> source{values.typed_data(), static_cast<int64_t>(count) * C};
@@ -529,15 +537,7 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
     return ffi::Error::InvalidArgument("hat kernel: alive must be [N]");
   }
   T* out[3];
-  for (int l = 0; l < count; ++l) {
-    auto result = outs.get<ffi::Buffer<DT>>(l);
-    if (!result.has_value()) return ffi::Error::InvalidArgument("hat kernel: result type");
-    const auto o_dims = (*result)->dimensions();
-    if (o_dims.size() != 2 || o_dims[0] != lats.lat[l].nodes || o_dims[1] != 2) {
-      return ffi::Error::InvalidArgument("hat kernel: a result is not [nodes, 2]");
-    }
-    out[l] = (*result)->typed_data();
-  }
+  if (auto error = read_results<DT>(outs, lats, 2, out); error.failure()) return error;
   auto run = [&](auto d) {
     constexpr int D = decltype(d)::value;
     const LiveVelocity<T, D> source{x.typed_data(), v.typed_data(), alive.typed_data(), count};
