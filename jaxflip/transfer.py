@@ -113,10 +113,25 @@ def g2p(
       u_pic: [N, d] the projected grid velocity at the particles, u_new(x_p).
     """
     with jax.named_scope("g2p"):
-        # One pass over the points for all axes, the new velocity and its change sampled
-        # together (the kernel reads u_new and u_old as they are; XLA gathers 1D fields).
-        sampled = native.interpolate_face_change(x, u_new, u_old, config)
-        u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
+        if config.transfer_kernels == "native":
+            # One pass over the points for all axes: the new velocity and its change as the
+            # two channels of each face field (for XLA's gather two 1D fields measured faster).
+            # Sampling u_new and u_old as they are instead, without this stack, measured no
+            # faster in the step (experiments/results/performance.md, section 22).
+            fields = [
+                jnp.stack([new.reshape(-1), (new - old).reshape(-1)], axis=1)
+                for new, old in zip(u_new, u_old, strict=True)
+            ]
+            sampled = native.interpolate_faces(x, fields, config)
+            u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
+        else:
+            pic, change = [], []
+            for axis in range(config.dim):
+                stencil = grid.face_stencil(x, config, axis)
+                pic.append(grid.gather(u_new[axis].reshape(-1), stencil))
+                change.append(grid.gather((u_new[axis] - u_old[axis]).reshape(-1), stencil))
+            u_pic = jnp.stack(pic, axis=1)
+            v_flip = v + jnp.stack(change, axis=1)
         v_new = flip_ratio * v_flip + (1.0 - flip_ratio) * u_pic
         return jnp.where(alive[:, None], v_new, v), u_pic
 

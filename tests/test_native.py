@@ -90,16 +90,14 @@ def test_the_face_kernels_are_the_per_axis_kernels_in_one_pass(dim, dtype, chann
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_the_p2g_and_g2p_kernels_are_the_face_kernels_on_stacked_values(dim, dtype, rng):
-    """P2G's splat of the velocities of live particles and G2P's sample of a field and its
-    change are, bit for bit, `splat_faces` of (v_a, 1) over those particles and
-    `interpolate_faces` of (new, new - old) stacked on the grid; and XLA's sums. A dead
-    particle, or a live one with a non-finite x or v, adds nothing, whatever it holds."""
+def test_the_p2g_kernel_is_the_face_splat_of_the_live_finite_particles(dim, dtype, rng):
+    """P2G's splat of the velocities of live particles is, bit for bit, `splat_faces` of
+    (v_a, 1) over those particles, and XLA's sums. A dead particle, or a live one with a
+    non-finite x or v, adds nothing, whatever it holds."""
     config = _config(dim)
     tolerance = 1e-5 if dtype == jnp.float32 else 1e-12
     lattices = native.face_lattices(config)
     splat_velocity = jax.jit(native.splat_face_velocity, static_argnums=3)
-    change = jax.jit(native.interpolate_face_change, static_argnums=3)
     for n in (500, 70_000):  # one thread, two threads
         x = np.array(_points(config, rng, n, dtype))
         v = rng.normal(size=(n, dim))
@@ -114,32 +112,14 @@ def test_the_p2g_and_g2p_kernels_are_the_face_kernels_on_stacked_values(dim, dty
         kept_values = jnp.where(kept[:, None, None], values, 0.0)
         splats = splat_velocity(x, v, alive, config)
         expected = native.splat_faces(kept_x, kept_values, config)
-        new = [jnp.asarray(rng.normal(size=shape), dtype) for shape, _ in lattices]
-        old = [jnp.asarray(rng.normal(size=shape), dtype) for shape, _ in lattices]
-        sampled = change(x, new, old, config)
-        stacked = [jnp.stack([a.ravel(), (a - b).ravel()], 1) for a, b in zip(new, old)]
-        assert sampled.shape == (n, 2, dim) and sampled.dtype == dtype
-        np.testing.assert_array_equal(sampled, native.interpolate_faces(x, stacked, config))
-        xla_sampled = native._reference_many(
-            "gather_change",
-            x,
-            tuple(f.ravel() for pair in zip(new, old) for f in pair),
-            config,
-            lattices,
-        )
-        scale = float(jnp.max(jnp.abs(xla_sampled[jnp.isfinite(x).all(1)])))
-        finite_rows = np.asarray(jnp.isfinite(x).all(1))
-        np.testing.assert_allclose(
-            sampled[finite_rows], xla_sampled[finite_rows], rtol=0, atol=tolerance * scale
-        )
+        reference = native._reference_many("splat_velocity", x, (v, alive), config, lattices)
         for a, lattice in enumerate(lattices):
             assert splats[a].shape == (int(np.prod(lattice[0])), 2)
             np.testing.assert_array_equal(splats[a], expected[a])
-            xla = native.reference("splat", kept_x, kept_values[:, a], config, *lattice)
             assert np.all(np.isfinite(splats[a]))
+            xla = native.reference("splat", kept_x, kept_values[:, a], config, *lattice)
             scale = float(jnp.max(jnp.abs(xla)))
             np.testing.assert_allclose(splats[a], xla, rtol=0, atol=tolerance * scale)
-            reference = native._reference_many("splat_velocity", x, (v, alive), config, lattices)
             np.testing.assert_allclose(splats[a], reference[a], rtol=0, atol=tolerance * scale)
 
 
@@ -256,20 +236,15 @@ def test_the_native_splat_vmaps(rng):
             np.testing.assert_allclose(splats[a][b], one, rtol=1e-12, atol=1e-14)
             one = native.reference("gather", x[b], fields[a][b], config, *lattice)
             np.testing.assert_allclose(sampled[b][:, :, a], one, rtol=1e-12, atol=1e-14)
-    # And P2G's and G2P's own kernels.
+    # And P2G's own kernel.
     alive = jnp.asarray(rng.uniform(size=(3, 200)) > 0.3)
     velocity_splats = jax.vmap(lambda x, v, a: native.splat_face_velocity(x, v, a, config))(
         x, values, alive
     )
-    new = [f[..., 0] for f in fields]
-    old = [f[..., 1] for f in fields]
-    changes = jax.vmap(lambda x, n, o: native.interpolate_face_change(x, n, o, config))(x, new, old)
     for b in range(3):
         one = native.splat_face_velocity(x[b], values[b], alive[b], config)
         for a in range(2):
             np.testing.assert_array_equal(velocity_splats[a][b], one[a])
-        one = native.interpolate_face_change(x[b], [f[b] for f in new], [f[b] for f in old], config)
-        np.testing.assert_array_equal(changes[b], one)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -21,11 +21,10 @@ How they are used:
 - `splat(x, values, config, lattice_shape, offset)` is `grid.scatter(values,
   grid.hat_stencil(x, ...))` and `interpolate(x, field, ...)` is `grid.gather(field, ...)`.
   `splat_faces` and `interpolate_faces` do the same for the d face lattices of the MAC grid
-  in one pass over the points (the RK2 sample uses the second): the same sums, bit for bit,
-  as d one-lattice calls, for a third of the passes over x and of the stencil arithmetic.
-  P2G's `splat_face_velocity` and G2P's `interpolate_face_change` are those two on the
-  operators' own arrays (v and alive; u_new and u_old), with the same sums bit for bit as
-  on the stacked arrays XLA would otherwise write first. With
+  in one pass over the points, which G2P and the RK2 sample use: the same sums, bit for
+  bit, as d one-lattice calls, for a third of the passes over x and of the stencil
+  arithmetic. P2G's `splat_face_velocity` is `splat_faces` on the operator's own arrays (v
+  and alive, no stacked copy), with the same sums bit for bit. With
   `Config.transfer_kernels == "native"`, float32 or float64 and 1-4 channels they call the
   kernel on the CPU (`lax.platform_dependent`: any other platform lowers the XLA
   expression); otherwise the XLA expression. Derivatives never go through
@@ -82,7 +81,6 @@ TARGETS = {
         "splat": "JaxflipHatSplatF32",
         "gather": "JaxflipHatGatherF32",
         "splat_velocity": "JaxflipHatSplatVelocityF32",
-        "gather_change": "JaxflipHatGatherChangeF32",
         "vcycle": "JaxflipVCycleF32",
         "mgpcg": "JaxflipMGPCGF32",
         "move": "JaxflipMoveParticlesF32",
@@ -91,7 +89,6 @@ TARGETS = {
         "splat": "JaxflipHatSplatF64",
         "gather": "JaxflipHatGatherF64",
         "splat_velocity": "JaxflipHatSplatVelocityF64",
-        "gather_change": "JaxflipHatGatherChangeF64",
         "vcycle": "JaxflipVCycleF64",
         "mgpcg": "JaxflipMGPCGF64",
         "move": "JaxflipMoveParticlesF64",
@@ -311,21 +308,6 @@ def splat_face_velocity(x, v, alive, config: Config) -> tuple[jnp.ndarray, ...]:
     return _dispatch("splat_velocity", x, (v, alive), config, face_lattices(config))
 
 
-def interpolate_face_change(x, new, old, config: Config) -> jnp.ndarray:
-    """G2P's samples: the d face fields `new` and their change `new - old`, interpolated at
-    the points in one pass, without stacking the two on the grid.
-
-    Args:
-      x: [N, d] positions [m]; new, old: d face arrays each (axis a: `grid.face_shape`),
-        any shape with M_a elements.
-
-    Returns: [N, 2, d]: [:, 0, a] = `interpolate` of new[a], [:, 1, a] = of new[a] - old[a],
-    bit for bit `interpolate_faces` of the two stacked as [M_a, 2].
-    """
-    data = tuple(f.reshape(-1) for pair in zip(new, old, strict=True) for f in pair)
-    return _dispatch("gather_change", x, data, config, face_lattices(config))
-
-
 def contributes(x, v, alive) -> jnp.ndarray:
     """[N] bool: the particles that P2G splats, alive with a finite x and v."""
     finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1)
@@ -348,13 +330,6 @@ def _reference_many(kind, x, data, config, lattices):
         weight = jnp.broadcast_to(keep.astype(x.dtype), v.shape)
         x = jnp.where(keep, x, jnp.asarray(config.origin, x.dtype))
         return _reference_many("splat", x, jnp.stack([momentum, weight], 2), config, lattices)
-    if kind == "gather_change":
-        new, old = data[0::2], data[1::2]
-        change = tuple(n - o for n, o in zip(new, old, strict=True))
-        samples = [
-            _reference_many("gather", x, fields, config, lattices) for fields in (new, change)
-        ]
-        return jnp.stack(samples, axis=1)
     return jnp.stack(
         [
             reference("gather", x, f, config, *lattice)
@@ -368,13 +343,10 @@ def _dispatch(kind, x, data, config, lattices):
     """`_native` where the kernel takes the call, else the XLA expression.
 
     data: splat values [N, L, C]; for a gather, the L fields [M_l, C]; for
-    "splat_velocity", (v [N, L], alive [N]); for "gather_change", the 2L fields (new_l,
-    old_l) flattened."""
+    "splat_velocity", (v [N, L], alive [N])."""
     if kind == "splat_velocity":
         v, alive = data
         usable = v.dtype == x.dtype and alive.dtype == jnp.bool_ and v.shape[1] == len(lattices)
-    elif kind == "gather_change":
-        usable = {a.dtype for a in data} == {x.dtype}
     else:
         arrays = data if kind == "gather" else (data,)
         channels = {a.shape[-1] for a in arrays}
@@ -396,8 +368,8 @@ def _dispatch(kind, x, data, config, lattices):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 3, 4))
 def _native(kind, x, data, config, lattices):
     """The kernel over L lattices ((shape, offset) pairs): a splat of values [N, L, C] to L
-    arrays [M_l, C], or a gather of L fields [M_l, C] to [N, C, L]; "splat_velocity" and
-    "gather_change" as `splat_face_velocity` and `interpolate_face_change`."""
+    arrays [M_l, C], or a gather of L fields [M_l, C] to [N, C, L]; "splat_velocity" as
+    `splat_face_velocity`."""
     attributes = dict(
         shape=np.asarray([n for shape, _ in lattices for n in shape], np.int64),
         origin=np.asarray(config.origin, np.float64),
@@ -415,10 +387,7 @@ def _native(kind, x, data, config, lattices):
             call = jax.ffi.ffi_call(target, results, vmap_method="sequential")
             operands = data if kind == "splat_velocity" else (data,)
             return tuple(call(x, *operands, **attributes))
-        if kind == "gather_change":
-            result = jax.ShapeDtypeStruct((x.shape[0], 2, len(lattices)), x.dtype)
-        else:
-            result = jax.ShapeDtypeStruct((x.shape[0], data[0].shape[1], len(lattices)), x.dtype)
+        result = jax.ShapeDtypeStruct((x.shape[0], data[0].shape[1], len(lattices)), x.dtype)
         call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
         return call(x, *data, **attributes)
 

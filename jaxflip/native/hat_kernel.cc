@@ -11,10 +11,9 @@
 //   b_k = min(floor(s_k), n_k - 2),  f_k = s_k - b_k,
 // and corner c (bit k set: the upper node along k) has weight prod_k (c_k ? f_k : 1 - f_k).
 // Each node or point sums its terms in the order the one-lattice call does, so the MAC call
-// equals d one-lattice calls bit for bit. P2G's and G2P's calls take their operators' own
-// arrays: the splat of the live particles' velocities (`LiveVelocity`), and the sample of
-// a projected field with its change since P2G (`gather_change_rows`). Only values are
-// computed here; jaxflip/native gives the call the derivative of the pure-JAX reference.
+// equals d one-lattice calls bit for bit. P2G's call takes its operator's own arrays: the
+// splat of the live particles' velocities (`LiveVelocity`). Only values are computed here;
+// jaxflip/native gives the call the derivative of the pure-JAX reference.
 #include <cmath>
 #include <cstdint>
 #include <type_traits>
@@ -290,42 +289,6 @@ void gather_rows(const T* x, const T* const* fields, int64_t points, const T* or
   });
 }
 
-// G2P's two samples: the fields new_l and their change new_l - old_l are interleaved
-// into a [nodes_l, 2] scratch, and `gather_rows` samples it: out[p][0][l] = sum_c w_pc
-// new_l[node_pc], out[p][1][l] = sum_c w_pc (new_l - old_l)[node_pc] (out [N, 2, count]).
-// That is the stacked field XLA would write, bit for bit; sampling two separate arrays
-// instead, each corner's pair of nodes takes two cache lines where the stack takes one, and
-// at 3D 64^3 that cost more than the stacking (performance.md, section 22). The scratch is
-// kept per calling thread and lattice, so a call allocates nothing after the first.
-template <typename T>
-std::vector<T>& change_scratch(int l) {
-  thread_local std::vector<T> scratch[3];
-  return scratch[l];
-}
-
-template <typename T, int D>
-void gather_change_rows(const T* x, const T* const* news, const T* const* olds,
-                        int64_t points, const T* origin, T dx, const Lattices<T>& lats,
-                        T* out) {
-  const T* stacked[3];
-  for (int l = 0; l < lats.count; ++l) {
-    const int64_t nodes = lats.lat[l].nodes;
-    std::vector<T>& scratch = change_scratch<T>(l);
-    if (scratch.size() < static_cast<size_t>(2 * nodes)) scratch.resize(2 * nodes);
-    T* __restrict target = scratch.data();
-    const T* __restrict now = news[l];
-    const T* __restrict before = olds[l];
-    over_two_threads(nodes, [&](int64_t begin, int64_t end, int) {
-      for (int64_t i = begin; i < end; ++i) {
-        target[2 * i] = now[i];
-        target[2 * i + 1] = now[i] - before[i];
-      }
-    });
-    stacked[l] = target;
-  }
-  gather_rows<T, D, 2>(x, stacked, points, origin, dx, lats, out);
-}
-
 // Dispatch on the dimension and the channel count, which the loops take as template
 // arguments: f(d, c) gets them as std::integral_constant tags.
 template <int C>
@@ -551,56 +514,6 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   return ffi::Error::Success();
 }
 
-// G2P's interpolation of `count` projected fields and their change since P2G: the fields
-// (`RemainingArgs`) are new_0, old_0, new_1, old_1, ..., each with nodes_l elements, and
-// the result is [N, 2, count] (`gather_change_rows`).
-template <ffi::DataType DT>
-ffi::Error gather_change_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
-                              ffi::Result<ffi::Buffer<DT>> out,
-                              ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
-                              ffi::Span<const double> offset, double dx) {
-  using T = ffi::NativeType<DT>;
-  if (fields.size() % 2 != 0) {
-    return ffi::Error::InvalidArgument("hat kernel: fields come in (new, old) pairs");
-  }
-  const int count = static_cast<int>(fields.size() / 2);
-  T o[3];
-  Lattices<T> lats;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
-      error.failure()) {
-    return error;
-  }
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
-  const T* data[6];
-  for (int f = 0; f < 2 * count; ++f) {
-    auto field = fields.get<ffi::Buffer<DT>>(f);
-    if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
-    if (static_cast<int64_t>(field->element_count()) != lats.lat[f / 2].nodes) {
-      return ffi::Error::InvalidArgument("hat kernel: a field's size is not its nodes");
-    }
-    data[f] = field->typed_data();
-  }
-  const T* news[3];
-  const T* olds[3];
-  for (int l = 0; l < count; ++l) {
-    news[l] = data[2 * l];
-    olds[l] = data[2 * l + 1];
-  }
-  const auto o_dims = out->dimensions();
-  if (o_dims.size() != 3 || o_dims[0] != points || o_dims[1] != 2 || o_dims[2] != count) {
-    return ffi::Error::InvalidArgument("hat kernel: result must be [N, 2, lattices]");
-  }
-  if (dim == 2) {
-    gather_change_rows<T, 2>(x.typed_data(), news, olds, points, o, static_cast<T>(dx), lats,
-                             out->typed_data());
-  } else {
-    gather_change_rows<T, 3>(x.typed_data(), news, olds, points, o, static_cast<T>(dx), lats,
-                             out->typed_data());
-  }
-  return ffi::Error::Success();
-}
-
 }  // namespace
 
 // One handler per operation and precision. The lattice attributes hold one row of d entries
@@ -636,14 +549,5 @@ JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .Arg<ffi::Buffer<ffi::PRED>>()                    \
                                     .RemainingRets() JAXFLIP_HAT_ATTRS);
-#define JAXFLIP_HAT_GATHER_CHANGE(name, DT)                                           \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_change_call<DT>,                         \
-                                ffi::Ffi::Bind()                                      \
-                                    .Arg<ffi::Buffer<DT>>()                           \
-                                    .RemainingArgs()                                  \
-                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
-
 JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF32, ffi::F32)
 JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF64, ffi::F64)
-JAXFLIP_HAT_GATHER_CHANGE(JaxflipHatGatherChangeF32, ffi::F32)
-JAXFLIP_HAT_GATHER_CHANGE(JaxflipHatGatherChangeF64, ffi::F64)
