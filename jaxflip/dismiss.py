@@ -14,11 +14,21 @@ from jaxflip import rows
 from jaxflip.config import Config
 
 
-def dismiss(x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
+def dismiss(
+    x: jnp.ndarray,
+    v: jnp.ndarray,
+    alive: jnp.ndarray,
+    config: Config,
+    x_start: jnp.ndarray | None = None,
+) -> jnp.ndarray:
     """[N] bool: `alive` and still inside the domain, slower than `kill_speed`, finite.
 
     Args:
       x: [N, d] positions [m]; v: [N, d] velocities [m/s]; alive: [N] bool.
+      x_start: [N, d] positions at the start of the substep [m], if given: a particle that
+        started it at a non-finite position (an imported state) is dismissed too. The wall
+        response clamps an infinite position onto the wall, so `x` alone would keep such a
+        particle alive, teleported there.
     """
     with jax.named_scope("dismiss"):
         low = jnp.asarray(config.origin, x.dtype)
@@ -27,4 +37,6 @@ def dismiss(x: jnp.ndarray, v: jnp.ndarray, alive: jnp.ndarray, config: Config) 
         # Compare squared speed: no sqrt, so no NaN gradient at v = 0.
         slow = rows.row_norm2(v) < config.kill_speed**2
         finite = rows.row_all(jnp.isfinite(x)) & rows.row_all(jnp.isfinite(v))
+        if x_start is not None:
+            finite = finite & rows.row_all(jnp.isfinite(x_start))
         return alive & inside & slow & finite

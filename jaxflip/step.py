@@ -122,7 +122,7 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
             x_new, v_new, alive, params.collision_damping, params.friction, config
         )
         x_new = collide.clamp_to_domain(x_new, alive, config)
-    alive_new = dismiss.dismiss(x_new, v_new, alive, config)
+    alive_new = dismiss.dismiss(x_new, v_new, alive, config, x_start=x)
 
     displacement2 = jnp.where(alive, rows.row_norm2(x_new - x), 0.0)
     max_cfl = jnp.sqrt(jnp.max(lax.stop_gradient(displacement2))) / config.dx

@@ -17,18 +17,23 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxflip import grid, native
+from jaxflip import grid, native, rows
 from jaxflip.config import Config
 
 
 def particle_counts(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
     """[*shape] int32 number of live particles in each cell.
 
+    A live particle at a non-finite position is not counted: its clamped cell index would
+    put it in a boundary cell it is not in (the step dismisses it at the end of the
+    substep).
+
     Args:
       x: [N, d] positions [m]; alive: [N] bool.
     """
     index = grid.cell_index(x, config)
-    counts = jnp.zeros((config.n_cells,), jnp.int32).at[index].add(alive.astype(jnp.int32))
+    counted = alive & rows.row_all(jnp.isfinite(x))
+    counts = jnp.zeros((config.n_cells,), jnp.int32).at[index].add(counted.astype(jnp.int32))
     return counts.reshape(config.shape)
 
 

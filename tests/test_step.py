@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import jaxflip
+from jaxflip import surface
 from jaxflip.state import FOAM_RED_THRESHOLD
 
 G = 9.81
@@ -264,3 +265,40 @@ def test_particles_holding_nan_are_dismissed_without_spreading_it(dim, options):
     # And the next step too: the dismissed particle keeps its NaN and stays harmless.
     again = step(poisoned, scene.params)
     assert np.all(np.isfinite(np.asarray(again.v)[np.asarray(again.alive)]))
+
+
+@pytest.mark.parametrize(
+    "dim, options",
+    [
+        (2, {}),
+        (2, {"transfer_kernels": "xla"}),
+        (2, {"free_surface": "ghost"}),
+        (2, {"transfer": "apic"}),
+        (3, {}),
+    ],
+)
+def test_live_particles_at_non_finite_positions_are_dismissed_where_they_are(dim, options):
+    """Live particles at an infinite and at a NaN position (an imported state) reach no
+    cell and no face, and are dismissed: the wall response clamps an infinite position onto
+    the wall, which had kept that particle alive, teleported into a corner. The others move
+    exactly as they would with both particles dead."""
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16 if dim == 2 else 8, **options)
+    step = jaxflip.make_step(scene.config)
+    state = step(scene.state, scene.params)
+    inside = np.flatnonzero(np.asarray(state.alive))
+    at_inf, at_nan = int(inside[3]), int(inside[-3])
+    x = state.x.at[at_inf].set(jnp.inf).at[at_nan, 0].set(jnp.nan)
+    poisoned = step(state.replace(x=x), scene.params)
+    both_dead = state.replace(alive=state.alive.at[at_inf].set(False).at[at_nan].set(False))
+    reference = step(both_dead, scene.params)
+
+    alive = np.asarray(poisoned.alive)
+    assert not alive[at_inf] and not alive[at_nan]
+    np.testing.assert_array_equal(alive, np.asarray(reference.alive))
+    others = np.ones(alive.shape, bool)
+    others[[at_inf, at_nan]] = False
+    for name in ("x", "v"):
+        ours = np.asarray(getattr(poisoned, name))[others]
+        np.testing.assert_array_equal(ours, np.asarray(getattr(reference, name))[others])
+    counts = surface.particle_counts(x, state.alive, scene.config)
+    assert int(counts.sum()) == int(state.alive.sum()) - 2
