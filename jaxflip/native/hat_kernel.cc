@@ -369,18 +369,28 @@ ffi::Error read_lattices(int dim, int count, ffi::Span<const int64_t> shape,
   return ffi::Error::Success();
 }
 
-// x [N, d], d = 2 or 3, with a d-entry origin (written in T to `o`), and `count`
-// lattices read into `lats` (`read_lattices`).
+// What every handler reads first: the points x [N, d], d = 2 or 3, the grid origin (in T)
+// and the `count` lattices (`read_lattices`).
+template <typename T>
+struct Geometry {
+  int dim = 0;
+  int64_t points = 0;
+  T origin[3] = {};
+  Lattices<T> lats;
+};
+
 template <typename T, typename Dims>
 ffi::Error read_geometry(const Dims& x_dims, int count, ffi::Span<const int64_t> shape,
-                         ffi::Span<const double> origin, ffi::Span<const double> offset, T* o,
-                         Lattices<T>* lats) {
+                         ffi::Span<const double> origin, ffi::Span<const double> offset,
+                         Geometry<T>* g) {
   if (x_dims.size() != 2 || (x_dims[1] != 2 && x_dims[1] != 3) ||
       static_cast<int64_t>(origin.size()) != x_dims[1]) {
     return ffi::Error::InvalidArgument("hat kernel: x must be [N, d], d = 2 or 3, d origins");
   }
-  for (int64_t k = 0; k < x_dims[1]; ++k) o[k] = static_cast<T>(origin[k]);
-  return read_lattices(static_cast<int>(x_dims[1]), count, shape, offset, lats);
+  g->dim = static_cast<int>(x_dims[1]);
+  g->points = x_dims[0];
+  for (int k = 0; k < g->dim; ++k) g->origin[k] = static_cast<T>(origin[k]);
+  return read_lattices(g->dim, count, shape, offset, &g->lats);
 }
 
 // A splat's results, one [nodes_l, C] array per lattice, into out[l].
@@ -407,14 +417,13 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
                       ffi::Span<const double> offset, double dx) {
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(outs.size());
-  T o[3];
-  Lattices<T> lats;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+  Geometry<T> g;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
       error.failure()) {
     return error;
   }
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
+  const Lattices<T>& lats = g.lats;
+  const int64_t points = g.points;
   const auto v_dims = values.dimensions();
   const bool one = count == 1 && v_dims.size() == 2;
   if (!one && !(v_dims.size() == 3 && v_dims[1] == count)) {
@@ -424,10 +433,10 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
   if (v_dims[0] != points) return ffi::Error::InvalidArgument("hat kernel: values rows != N");
   T* out[3];
   if (auto error = read_results<DT>(outs, lats, channels, out); error.failure()) return error;
-  return with_sizes(dim, channels, [&](auto d, auto c) {
+  return with_sizes(g.dim, channels, [&](auto d, auto c) {
     constexpr int C = decltype(c)::value;
     const RowValues<T, C> source{values.typed_data(), static_cast<int64_t>(count) * C};
-    splat_rows<T, decltype(d)::value, C>(x.typed_data(), source, points, o,
+    splat_rows<T, decltype(d)::value, C>(x.typed_data(), source, points, g.origin,
                                          static_cast<T>(dx), lats, out);
   });
 }
@@ -441,14 +450,13 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
                        double dx) {
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(fields.size());
-  T o[3];
-  Lattices<T> lats;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+  Geometry<T> g;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
       error.failure()) {
     return error;
   }
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
+  const Lattices<T>& lats = g.lats;
+  const int64_t points = g.points;
   const T* data[3];
   int64_t channels = 0;
   for (int l = 0; l < count; ++l) {
@@ -469,9 +477,9 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
   if (!shape_ok) {
     return ffi::Error::InvalidArgument("hat kernel: result must be [N, C] or [N, C, lattices]");
   }
-  return with_sizes(dim, channels, [&](auto d, auto c) {
+  return with_sizes(g.dim, channels, [&](auto d, auto c) {
     gather_rows<T, decltype(d)::value, decltype(c)::value>(
-        x.typed_data(), data, points, o, static_cast<T>(dx), lats, out->typed_data());
+        x.typed_data(), data, points, g.origin, static_cast<T>(dx), lats, out->typed_data());
   });
 }
 
@@ -484,14 +492,13 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                                ffi::Span<const double> offset, double dx) {
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(outs.size());
-  T o[3];
-  Lattices<T> lats;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, o, &lats);
+  Geometry<T> g;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
       error.failure()) {
     return error;
   }
-  const int dim = static_cast<int>(x.dimensions()[1]);
-  const int64_t points = x.dimensions()[0];
+  const Lattices<T>& lats = g.lats;
+  const int64_t points = g.points;
   const auto v_dims = v.dimensions();
   if (v_dims.size() != 2 || v_dims[0] != points || v_dims[1] != count) {
     return ffi::Error::InvalidArgument("hat kernel: v must be [N, lattices]");
@@ -501,17 +508,12 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   }
   T* out[3];
   if (auto error = read_results<DT>(outs, lats, 2, out); error.failure()) return error;
-  auto run = [&](auto d) {
+  return with_sizes(g.dim, 2, [&](auto d, auto) {  // (momentum, weight): 2 channels
     constexpr int D = decltype(d)::value;
     const LiveVelocity<T, D> source{x.typed_data(), v.typed_data(), alive.typed_data(), count};
-    splat_rows<T, D, 2>(x.typed_data(), source, points, o, static_cast<T>(dx), lats, out);
-  };
-  if (dim == 2) {
-    run(std::integral_constant<int, 2>{});
-  } else {
-    run(std::integral_constant<int, 3>{});
-  }
-  return ffi::Error::Success();
+    splat_rows<T, D, 2>(x.typed_data(), source, points, g.origin, static_cast<T>(dx), lats,
+                        out);
+  });
 }
 
 }  // namespace
