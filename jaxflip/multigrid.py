@@ -273,7 +273,7 @@ def make_preconditioner(
 
     if kernel == "xla":
         return xla_cycle
-    from jaxflip import native  # native builds on grid and config only
+    from jaxflip import native  # native builds on grid, rows and config only
 
     arrays = kernel_levels(levels)
 

@@ -64,7 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflip import grid
+from jaxflip import grid, rows
 from jaxflip.config import Config
 
 # Compiled together into one library: the particle transfers, the multigrid V-cycle and the
@@ -310,7 +310,9 @@ def splat_face_velocity(x, v, alive, config: Config) -> tuple[jnp.ndarray, ...]:
 
 def contributes(x, v, alive) -> jnp.ndarray:
     """[N] bool: the particles that P2G splats, alive with a finite x and v."""
-    finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1)
+    # Column-wise ands (`rows`): a reduction over the short minor axis would be a library
+    # call that XLA:CPU cannot fuse with the work around it.
+    finite = rows.row_all(jnp.isfinite(x)) & rows.row_all(jnp.isfinite(v))
     return alive & finite
 
 
