@@ -255,7 +255,13 @@ def step_pure(
     if config.transfer == "apic" and affine.shape[1:] != (config.dim, config.dim):
         affine = jnp.zeros((state.x.shape[0], config.dim, config.dim), dtype)  # start APIC
     carry = (state.x, state.v, affine, state.alive, state.t)
-    if config.max_substeps == config.substeps:
+    if config.max_substeps == config.substeps == 1:
+        # One substep: no loop at all. A scan of length one stays a while loop in XLA,
+        # whose carried particle arrays are copied and whose body XLA cannot fuse with
+        # the work around it (performance.md, section 27).
+        dt = jnp.asarray(config.dt, dtype)
+        carry, stats = _one_substep(carry, acceleration, params, geometry, dt, config)
+    elif config.max_substeps == config.substeps:
         # Fixed schedule: a plain scan, the cheapest to differentiate.
         dt = jnp.asarray(config.dt / config.substeps, dtype)
         carry, per_substep = lax.scan(

@@ -126,6 +126,48 @@ def test_an_adaptive_step_evaluated_is_its_differentiated_form():
     np.testing.assert_allclose(push[:, 1], 0.0, atol=1e-9)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_single_fixed_substep_computes_what_the_substep_loop_computes(dim):
+    """With one fixed substep the step runs it without a loop (performance.md, section 27).
+    The adaptive schedule, when it takes one substep, runs the same substep inside its
+    while loop: the two must give the same state and stats, evaluated and differentiated."""
+    resolution = 16 if dim == 2 else 8
+    fixed = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, max_substeps=1)
+    # cfl so large that the adaptive count is its minimum, one substep.
+    looped = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, max_substeps=4, cfl=50.0)
+    fixed_step, looped_step = jaxflip.make_step(fixed.config), jaxflip.make_step(looped.config)
+    jaxpr = jax.make_jaxpr(fixed_step._traced_step)(fixed.state, fixed.params)
+    particle_loops = [
+        eqn.primitive.name
+        for eqn in jaxpr.eqns
+        if eqn.primitive.name in ("scan", "while")
+        and any(getattr(v.aval, "shape", None) == fixed.state.x.shape for v in eqn.invars)
+    ]
+    assert particle_loops == []
+    a, b = fixed.state, looped.state
+    for _ in range(5):
+        a, b = fixed_step(a, fixed.params), looped_step(b, looped.params)
+        assert int(b.stats.substeps) == int(a.stats.substeps) == 1
+    for name in ("x", "v", "alive", "t", "step_index"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-13)
+    for name in ("cg_iterations", "cg_residual", "divergence", "max_cfl"):
+        np.testing.assert_allclose(
+            getattr(a.stats, name), getattr(b.stats, name), rtol=1e-9, atol=1e-13
+        )
+
+    def final_x(step, scene, gravity):
+        state = scene.state
+        for _ in range(2):
+            state = step(state, scene.params.replace(gravity=gravity))
+        return jnp.mean(state.x[:, 0])
+
+    g = fixed.params.gravity
+    grad_fixed = jax.grad(lambda g: final_x(fixed_step, fixed, g))(g)
+    grad_looped = jax.grad(lambda g: final_x(looped_step, looped, g))(g)
+    np.testing.assert_allclose(grad_fixed, grad_looped, rtol=1e-9, atol=1e-12)
+    assert np.abs(np.asarray(grad_fixed)).max() > 0
+
+
 def test_solver_diagnostics_are_recorded():
     scene = jaxflip.scenes.dam_break(dim=2, resolution=16, cg_tol=1e-10)
     step = jaxflip.make_step(scene.config)
