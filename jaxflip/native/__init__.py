@@ -74,7 +74,22 @@ SOURCES = tuple(
     for name in ("hat_kernel.cc", "vcycle_kernel.cc", "particle_kernel.cc")
 )
 HEADERS = (pathlib.Path(__file__).with_name("two_threads.h"),)
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
+# -ffp-contract=off: no multiply-adds the source does not ask for, so the sums are the XLA
+# expressions' where the kernels promise that. -fno-trapping-math: the kernels' loops are
+# selects around operations that are done unconditionally (a division by a diagonal that
+# is 1 off the solved cells, say); under GCC's default -ftrapping-math such a loop is not
+# if-converted, so it stays scalar, with a branch and a division per cell. No floating-point
+# exceptions are enabled in these processes, and the flag permits no reassociation and no
+# contraction, so every result is the same bit for bit (performance.md, section 27).
+FLAGS = (
+    "-O3",
+    "-std=c++17",
+    "-shared",
+    "-fPIC",
+    "-pthread",
+    "-ffp-contract=off",
+    "-fno-trapping-math",
+)
 TUNED_FLAGS = ("-march=native",)
 TARGETS = {
     np.dtype(np.float32): {

@@ -32,8 +32,12 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-// Levels with at least this many cells split their passes between two threads.
+// Passes over a level's solved cells split between two threads from this many solved
+// cells; passes over all of a level's cells (the zeroing at the start of a call) from
+// kParallelRowCells cells. Below that a pass takes ~10-20 us, less than a thread's start
+// and the handing over of chunks (performance.md, section 27).
 constexpr int64_t kParallelCells = 16384;
+constexpr int64_t kParallelRowCells = 131072;
 
 // ---------------------------------------------------------------------------------------
 // Two threads for the passes of one call. The calling thread and one worker claim chunks of
@@ -53,6 +57,7 @@ class Team {
   }
 
   void start() {
+    started_ = true;  // once: where no thread can be had, the caller does every chunk
     try {
       worker_ = std::thread([this] { work(); });
     } catch (const std::system_error&) {
@@ -61,8 +66,11 @@ class Team {
   }
 
   // Calls f(chunk) for chunk in [0, chunks), on both threads when the worker runs.
+  // The worker starts with the first pass of two or more chunks: a call whose passes are
+  // all small never starts a thread.
   template <typename F>
   void run(int64_t chunks, const F& f) {
+    if (chunks >= 2 && !started_) start();
     if (!worker_.joinable() || chunks < 2) {
       for (int64_t c = 0; c < chunks; ++c) f(c);
       return;
@@ -125,6 +133,7 @@ class Team {
   std::atomic<int64_t> done_{0};
   std::atomic<bool> stop_{false};
   uint64_t pass_ = 0;
+  bool started_ = false;
   Job jobs_[2] = {};
   std::thread worker_;
 };
@@ -197,7 +206,7 @@ double sum_chunks(Team& team, int64_t count, int64_t chunks, const F& f) {
 // Chunks of a level's rows: kMaxChunks for large levels, else one.
 template <typename T>
 int64_t row_chunks(const Level<T>& level) {
-  return level.cells() >= kParallelCells ? std::min<int64_t>(level.rows(), kMaxChunks) : 1;
+  return level.cells() >= kParallelRowCells ? std::min<int64_t>(level.rows(), kMaxChunks) : 1;
 }
 
 // Chunks of a level's rows with solved cells: kMaxChunks once their spans hold enough
@@ -304,9 +313,11 @@ void residual(Team& team, Level<T>& L) {
     T az[kMaxRow];
     apply_row(L, L.z, i, j, lo, hi, az);
     const int64_t cell = (i * L.n[1] + j) * L.n[2];
-    for (int64_t k = lo; k < hi; ++k) {
-      L.residual[cell + k] = L.diagonal[cell + k] > T(0) ? L.r[cell + k] - az[k] : T(0);
-    }
+    // Local restrict pointers: through the level's members the loop did not vectorise.
+    const T* __restrict__ d = L.diagonal + cell;
+    const T* __restrict__ r = L.r + cell;
+    T* __restrict__ out = L.residual + cell;
+    for (int64_t k = lo; k < hi; ++k) out[k] = d[k] > T(0) ? r[k] - az[k] : T(0);
   });
 }
 
@@ -603,7 +614,6 @@ ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result
   if (error.failure()) return error;
   std::vector<Level<T>>& levels = h.levels;
   Team team;
-  if (levels[0].cells() >= kParallelCells) team.start();
   for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
   levels[0].r = const_cast<T*>(r.typed_data());  // read only: level 0's r is the input
   const T scale = dim == 2 ? T(1) : T(0.5);  // 2^(2-d)
@@ -667,7 +677,6 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
   T* x = x_out->typed_data();
   const T* rhs = b.typed_data();
   Team team;
-  if (cells >= kParallelCells) team.start();
   for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
   L.r = r;
   const T scale = dim == 2 ? T(1) : T(0.5);
