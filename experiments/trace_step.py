@@ -70,13 +70,20 @@ def trace_events(directory: str) -> list[dict]:
     return [e for e in events if e.get("ph") == "X"]
 
 
-def trace_case(dim: int, resolution: int, warm: int, steps: int) -> dict:
-    """Per-thunk times [ms per step] of the jitted dam-break step, with their attribution."""
+def trace_case(
+    dim: int, resolution: int, warm: int, steps: int, max_substeps: int | None = None
+) -> dict:
+    """Per-thunk times [ms per step] of the jitted dam-break step, with their attribution.
+
+    `max_substeps` None keeps the scene's adaptive schedule; 1 is one fixed substep per
+    step, as in `compare_phiflow.py`.
+    """
     import jax
 
     import jaxflip
 
-    scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution)
+    extra = {} if max_substeps is None else {"max_substeps": max_substeps}
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, **extra)
     step = jaxflip.make_step(scene.config)
     state, params = scene.state, scene.params
     for _ in range(warm):
@@ -170,12 +177,18 @@ def main(argv=None) -> int:
     parser.add_argument("--warm", type=int, default=5, help="dam-break steps before tracing")
     parser.add_argument("--steps", type=int, default=10, help="steps traced")
     parser.add_argument("--top", type=int, default=25, help="longest thunks listed")
+    parser.add_argument(
+        "--max-substeps",
+        type=int,
+        default=None,
+        help="substeps per step at most (1: one fixed substep, as in compare_phiflow.py)",
+    )
     parser.add_argument("--out", default=os.path.join(HERE, "results", "trace.md"))
     args = parser.parse_args(argv)
     results = []
     for size in args.sizes:
         dim, resolution = map(int, size.split(":"))
-        results.append(trace_case(dim, resolution, args.warm, args.steps))
+        results.append(trace_case(dim, resolution, args.warm, args.steps, args.max_substeps))
     write_report(markdown(results, argv, args.top), args.out)
     return 0
 

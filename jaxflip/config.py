@@ -129,12 +129,14 @@ class Config:
         are solid (a voxelised collision field).
       collider_margin: particles are pushed this many cells outside the colliders' surface.
       transfer_kernels: how the hat-kernel transfers between particles and grid run (the
-        P2G splat, the G2P and advection interpolations, the particle density), and the
-        particles' move with the wall collisions (`collide.advance_and_collide_walls`): "native"
-        (the default) - compiled C++ kernels on CPU runs (`jaxflip.native`, built on first
-        use with the system compiler; XLA with one warning where they cannot be built, and
-        always on other platforms); "xla" - XLA's scatter-add and gather. The same sums up
-        to float rounding; derivatives are XLA's either way.
+        P2G splat, the G2P and advection interpolations, the particle density), the
+        particles' move with the wall collisions (`collide.advance_and_collide_walls`)
+        and the velocity extrapolation (`extrapolate.extrapolate`; its values are XLA's
+        bit for bit): "native" (the default) - compiled C++ kernels on CPU runs
+        (`jaxflip.native`, built on first use with the system compiler; XLA with one
+        warning where they cannot be built, and always on other platforms); "xla" - XLA's
+        scatter-add and gather. The same sums up to float rounding; derivatives are XLA's
+        either way.
       multigrid_kernel: how the multigrid-preconditioned CG (preconditioner "multigrid")
         runs: "native" (the default) - the whole solve, V-cycles and CG, as one compiled C++
         call on CPU runs (`jaxflip.native.mgpcg`; XLA with one warning where it cannot be

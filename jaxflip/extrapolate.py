@@ -66,18 +66,40 @@ def extrapolate_component(
 
 
 def extrapolate(
-    u: MACVelocity, valid: tuple, solid_face: tuple, layers: int
-) -> tuple[MACVelocity, tuple]:
+    u: MACVelocity,
+    valid: tuple,
+    solid_face: tuple,
+    layers: int,
+    kernel: str = "xla",
+    with_valid: bool = True,
+) -> tuple[MACVelocity, tuple | None]:
     """Extrapolate every component of a MAC velocity; see `extrapolate_component`.
 
     Args:
       u: MAC velocity [m/s]; valid: per-component bool masks; solid_face: per-component
         bool masks of solid faces (neither sources nor targets).
+      kernel: "xla", the jax.numpy expression; "native", the compiled kernel where it runs
+        (`jaxflip.native.extrapolate_component`: the same values bit for bit, all layers of
+        a component in one call, touching only the faces near valid ones; the expression
+        elsewhere). Derivatives are the expression's either way.
+      with_valid: whether to return the valid masks after extrapolation (None if not; the
+        step discards them, and the kernel then skips writing them).
+
+    Returns: (u, valid) after extrapolation.
     """
+
+    def reference(values, ok, solid):
+        return extrapolate_component(values, ok & ~solid, ~solid, layers)
+
     with jax.named_scope("extrapolate"):
         out_u, out_valid = [], []
         for c, ok, solid in zip(u, valid, solid_face, strict=True):
-            c2, ok2 = extrapolate_component(c, ok & ~solid, ~solid, layers)
+            if kernel == "native":
+                from jaxflip import native  # native imports grid, rows and config only
+
+                c2, ok2 = native.extrapolate_component(c, ok, solid, layers, reference, with_valid)
+            else:
+                c2, ok2 = reference(c, ok, solid)
             out_u.append(c2)
             out_valid.append(ok2)
-        return tuple(out_u), tuple(out_valid)
+        return tuple(out_u), (tuple(out_valid) if with_valid else None)

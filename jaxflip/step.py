@@ -86,7 +86,8 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     v = forces.apply_acceleration(v, acceleration, alive, dt)
     v = forces.apply_surface_liveliness(v, x, alive, fluid, solid, t, params, dt, config)
     u, valid = transfer.p2g(x, v, alive, config, affine if apic else None)
-    u, _ = extrapolate.extrapolate(u, valid, solid_face, layers)
+    kernel = config.transfer_kernels
+    u, _ = extrapolate.extrapolate(u, valid, solid_face, layers, kernel, with_valid=False)
     # The FLIP reference field is saved before the boundary is enforced (thesis order: copy
     # vel -> oldvel, then Gas Enforce Boundary): a particle resting on a wall then sees the
     # wall's correction of its velocity in u_new - u_old, instead of falling into the wall.
@@ -105,7 +106,9 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     u_new = boundary.limit_velocity(u_new, params.velocity_limit)
     # Faces next to fluid now hold projected velocity; refill the air layers from them.
     near_fluid = _faces_near(fluid, config)
-    u_new, _ = extrapolate.extrapolate(u_new, near_fluid, solid_face, layers)
+    u_new, _ = extrapolate.extrapolate(
+        u_new, near_fluid, solid_face, layers, kernel, with_valid=False
+    )
     u_new = boundary.enforce_boundary(u_new, solid_face)
 
     if apic:

@@ -42,11 +42,22 @@ def mark_fluid(
 ) -> jnp.ndarray:
     """[*shape] bool, True on cells that hold a live particle and are not solid.
 
+    With `config.transfer_kernels == "native"` one compiled pass over the particles on CPU
+    runs (`jaxflip.native.mark_fluid`, the same cells exactly).
+
     Args:
       x: [N, d] positions [m]; alive: [N] bool; solid: [*shape] bool solid cells.
     """
-    with jax.named_scope("mark_fluid"):
+
+    def reference(x, alive, solid):
         return (particle_counts(x, alive, config) > 0) & ~solid
+
+    with jax.named_scope("mark_fluid"):
+        if config.transfer_kernels == "native":
+            from jaxflip import native  # native imports grid, rows and config only
+
+            return native.mark_fluid(x, alive, solid, config, reference)
+        return reference(x, alive, solid)
 
 
 def particle_sdf(

@@ -172,19 +172,24 @@ def test_operators_are_read_from_the_named_scopes_of_an_op_name():
 
 def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
     """The traced step's thunks are found in the compiled HLO and attributed to operators:
-    the P2G kernel to p2g, the pressure solve to project, the extrapolation's fusions to
-    extrapolate."""
+    the P2G kernel to p2g, the pressure solve to project, the extrapolation's kernel (or,
+    without the kernels, its fusions) to extrapolate, the forces' fusions to forces."""
     import trace_step
 
     from jaxflip import native
 
+    kind = "kernel" if native.available() else "xla"
     result = trace_step.trace_case(2, 32, warm=2, steps=2)
     groups = {(row["operator"], row["kind"]) for row in result["rows"]}
-    assert ("extrapolate", "xla") in groups
+    assert {("extrapolate", kind), ("forces", "xla")} <= groups
     if native.available():
         assert {("p2g", "kernel"), ("project", "kernel")} <= groups
     assert all(row["ms"] >= 0 for row in result["rows"]) and result["wall_ms"] > 0
+    # One fixed substep: no while loop around the substep.
+    single = trace_step.trace_case(2, 16, warm=1, steps=2, max_substeps=1)
+    assert ("(unscoped)", "while") not in {(r["operator"], r["kind"]) for r in single["rows"]}
     out = tmp_path / "trace.md"
-    assert trace_step.main(["--sizes", "2:16", "--steps", "2", "--out", str(out)]) == 0
+    argv = ["--sizes", "2:16", "--steps", "2", "--max-substeps", "1", "--out", str(out)]
+    assert trace_step.main(argv) == 0
     text = out.read_text()
-    assert "## 2D 16x16" in text and "| extrapolate | xla | grid |" in text
+    assert "## 2D 16x16" in text and f"| extrapolate | {kind} | grid |" in text

@@ -399,3 +399,174 @@ def test_the_particle_move_kernel_vmaps(rng):
     for b in range(3):
         for ours, one in zip(batched, move(x[b], u[b], v[b], alive[b]), strict=True):
             np.testing.assert_array_equal(ours[b], one)
+
+
+def _extrapolation_case(rng, shape, dtype):
+    """A face array with NaN, inf and -0 on faces that are not valid and on some that are,
+    random valid faces (a dense and a sparse part) and random solid faces."""
+    values = rng.normal(size=shape)
+    values[rng.random(shape) < 0.1] = np.nan
+    values[rng.random(shape) < 0.1] = -0.0
+    values[rng.random(shape) < 0.05] = np.inf
+    valid = rng.random(shape) < np.where(np.arange(shape[-1]) < shape[-1] // 2, 0.4, 0.03)
+    solid = rng.random(shape) < 0.15
+    return jnp.asarray(values, dtype), jnp.asarray(valid), jnp.asarray(solid)
+
+
+def _extrapolation_reference(layers):
+    from jaxflip import extrapolate
+
+    def reference(values, valid, solid):
+        return extrapolate.extrapolate_component(values, valid & ~solid, ~solid, layers)
+
+    return reference
+
+
+# Rows shorter and longer than the kernel's vector chunk (8 floats), of one face, and a
+# 3D case shaped like a MAC component.
+EXTRAPOLATION_SHAPES = [
+    (7,),
+    (1,),
+    (40,),
+    (9, 8),
+    (5, 1),
+    (65, 64),
+    (3, 1, 4),
+    (5, 6, 7),
+    (9, 10, 33),
+]
+
+
+@pytest.mark.parametrize("shape", EXTRAPOLATION_SHAPES, ids=str)
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_the_extrapolation_kernel_computes_what_xla_computes_bit_for_bit(shape, dtype, rng):
+    """Every layer count, with and without the valid mask: the values' bits (NaN, inf and -0
+    included) and the masks are the XLA expression's."""
+    values, valid, solid = _extrapolation_case(rng, shape, dtype)
+    for layers in (0, 1, 2, 3):
+        reference = _extrapolation_reference(layers)
+        expected_values, expected_valid = jax.jit(reference)(values, valid, solid)
+        for with_valid in (True, False):
+            ours_values, ours_valid = jax.jit(
+                lambda v, o, s, n=layers, w=with_valid, r=reference: native.extrapolate_component(
+                    v, o, s, n, r, w
+                )
+            )(values, valid, solid)
+            np.testing.assert_array_equal(
+                np.asarray(ours_values).view(np.uint8), np.asarray(expected_values).view(np.uint8)
+            )
+            if with_valid:
+                np.testing.assert_array_equal(ours_valid, expected_valid)
+            else:
+                assert ours_valid is None
+    if values.size >= 40:  # the case fills faces and leaves faces unfilled
+        assert int(expected_valid.sum()) > int((valid & ~solid).sum())
+        assert int((~expected_valid & ~solid).sum()) > 0
+
+
+def test_the_extrapolation_kernel_runs_in_the_step():
+    import jaxflip
+
+    scene = jaxflip.scenes.dam_break(dim=3, resolution=8)
+    target = native.TARGETS[np.dtype(scene.state.x.dtype)]["extrapolate"]
+
+    def step_text(config):
+        return jax.jit(jaxflip.make_step(config)).lower(scene.state, scene.params).as_text()
+
+    # Before and after the projection, one call per face component.
+    assert step_text(scene.config).count(f"@{target}(") == 2 * 3
+    assert target not in step_text(scene.config.replace(transfer_kernels="xla"))
+
+
+def test_the_extrapolation_kernel_has_the_xla_derivative(rng):
+    """Reverse and forward derivatives with respect to the values are the XLA expression's."""
+    from jaxflip import extrapolate
+
+    shape = (9, 10, 12)
+    values, valid, solid = _extrapolation_case(rng, shape, jnp.float64)
+    values = jnp.asarray(rng.normal(size=shape))  # finite, so that the derivative is
+    u = (values, values[:, :9], values[:, :, :11])
+    masks = (valid, valid[:, :9], valid[:, :, :11])
+    solids = (solid, solid[:, :9], solid[:, :, :11])
+    weights = tuple(jnp.asarray(rng.normal(size=c.shape)) for c in u)
+
+    def loss(kernel):
+        def f(*u):
+            out, _ = extrapolate.extrapolate(u, masks, solids, 2, kernel, with_valid=False)
+            return sum(jnp.sum(w * c**2) for w, c in zip(weights, out, strict=True))
+
+        return jax.jit(f)
+
+    ours_loss, xla_loss = loss("native"), loss("xla")
+    assert float(ours_loss(*u)) == float(xla_loss(*u))
+    ours = jax.grad(ours_loss, argnums=(0, 1, 2))(*u)
+    xla = jax.grad(xla_loss, argnums=(0, 1, 2))(*u)
+    for a, b in zip(ours, xla, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert all(float(jnp.abs(a).sum()) > 0 for a in ours)
+    tangents = tuple(jnp.asarray(rng.normal(size=c.shape)) for c in u)
+    _assert_forward_derivatives_agree(ours_loss, xla_loss, u, tangents, rtol=0)
+
+
+def test_the_extrapolation_kernel_vmaps_and_leaves_other_cases_to_xla(rng):
+    values, valid, solid = _extrapolation_case(rng, (3, 6, 20), jnp.float32)
+    reference = _extrapolation_reference(2)
+    batched = jax.vmap(lambda v, o, s: native.extrapolate_component(v, o, s, 2, reference))(
+        values, valid, solid
+    )
+    for b in range(3):
+        expected = reference(values[b], valid[b], solid[b])
+        np.testing.assert_array_equal(batched[0][b], expected[0])
+        np.testing.assert_array_equal(batched[1][b], expected[1])
+    # More layers than a byte counts, and integer values: the expression itself.
+    many = _extrapolation_reference(native.EXTRAPOLATION_MAX_LAYERS + 1)
+    ours = native.extrapolate_component(values[0], valid[0], solid[0], 254, many)
+    text = jax.jit(lambda v: native.extrapolate_component(v, valid[0], solid[0], 254, many)[0])
+    assert "Extrapolate" not in text.lower(values[0]).as_text()
+    np.testing.assert_array_equal(ours[0], many(values[0], valid[0], solid[0])[0])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("dx", [1 / 16, 0.1, 0.0371])
+def test_the_fluid_mark_kernel_marks_what_xla_marks(dim, dtype, dx, rng):
+    """The same cells exactly, for particles on cell faces and one ulp either side of them,
+    outside the box (3e38 m: finite, though (x - origin) / dx is not in float32), dead or
+    holding a non-finite position; a shifted origin."""
+    from jaxflip import surface
+
+    config = Config(
+        dim=dim,
+        shape=(13, 11, 9)[:dim],
+        dx=dx,
+        dt=0.01,
+        origin=(0.25, -1.0, 3.0)[:dim],
+    )
+    size, origin = np.asarray(config.domain_size), np.asarray(config.origin)
+    x = rng.uniform(-0.1, 0.6, size=(3000, dim)) * size  # the upper cells stay empty
+    on_faces = np.round(x[:1000] / dx) * dx
+    x[:1000] = on_faces
+    x[1000:2000] = on_faces * (1 + rng.choice([-1, 1], size=on_faces.shape) * np.finfo(dtype).eps)
+    x = x + origin
+    x[2000], x[2001], x[2002, 0], x[2003], x[2004] = np.nan, np.inf, -np.inf, 1e30, 3e38
+    alive = jnp.asarray(rng.random(3000) < 0.7)
+    solid = jnp.asarray(rng.random(config.shape) < 0.2)
+    x = jnp.asarray(x, dtype)
+
+    def mark(config):
+        return jax.jit(lambda x, a, s: surface.mark_fluid(x, a, s, config))
+
+    ours = mark(config)(x, alive, solid)
+    xla = mark(config.replace(transfer_kernels="xla"))(x, alive, solid)
+    np.testing.assert_array_equal(ours, xla)
+    assert 0 < int(ours.sum()) < int((~solid).sum())
+    text = jax.jit(lambda x: surface.mark_fluid(x, alive, solid, config)).lower(x).as_text()
+    assert f"@{native.TARGETS[np.dtype(dtype)]['mark_fluid']}(" in text
+    # A mask has no derivative, and asking for one through it is no error.
+    grad = jax.grad(lambda x: jnp.sum(surface.mark_fluid(x, alive, solid, config) * 1.0))(x)
+    assert not np.any(np.asarray(grad))
+    batched = jax.vmap(lambda x: surface.mark_fluid(x, alive, solid, config))(
+        jnp.stack([x, x[::-1]])
+    )
+    np.testing.assert_array_equal(batched[0], ours)
+    np.testing.assert_array_equal(batched[1], mark(config)(x[::-1], alive, solid))

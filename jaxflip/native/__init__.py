@@ -1,7 +1,7 @@
 """Compiled CPU kernels for the particle transfers, the pressure solve and the particles'
 move, with XLA's derivatives.
 
-Three sources (and a shared header, `two_threads.h`), built into one library:
+Four sources (and a shared header, `two_threads.h`), built into one library:
 
 - `hat_kernel.cc`, the hat-kernel transfers. XLA:CPU turns `grid.scatter` and `grid.gather`
   into 2^d scatter-add or gather loops that each re-read the stencil's index and weight
@@ -15,6 +15,10 @@ Three sources (and a shared header, `two_threads.h`), built into one library:
 - `particle_kernel.cc`, the end of a substep's advection: x + u dt on the live particles,
   then the wall collisions (`collide.advance_and_collide_walls`), one pass over the
   particles where XLA made four to six (performance.md, section 20).
+- `extrapolate_kernel.cc`, the velocity extrapolation into the air
+  (`extrapolate.extrapolate_component`), all layers of a face component in one call, in
+  place and only on the rows near the liquid, where XLA makes four to six passes over the
+  whole array per layer (performance.md, section 29).
 
 How they are used:
 
@@ -34,8 +38,10 @@ How they are used:
   `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
   levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and
   forward mode solve one more system with the same operator, by the same kernel.
-- `move_particles(x, u, v, alive, ...)` is that move and the walls, with the derivative of
-  the XLA expression (the caller's `reference`), as for the transfers.
+- `move_particles(x, u, v, alive, ...)` is that move and the walls, and
+  `extrapolate_component(values, valid, solid, layers, reference)` the extrapolation, each
+  with the derivative of the XLA expression (the caller's `reference`), as for the
+  transfers; the extrapolation's values are the expression's bit for bit.
 - The library is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
   against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default `~/.cache/jaxflip`)
   for this CPU, keyed by a hash of the sources, the flags, the jaxlib version and the CPU's
@@ -67,11 +73,17 @@ import numpy as np
 from jaxflip import grid, rows
 from jaxflip.config import Config
 
-# Compiled together into one library: the particle transfers, the multigrid V-cycle and the
-# particles' move with the wall collisions; HEADERS are included by them (and hashed too).
+# Compiled together into one library: the particle transfers, the multigrid V-cycle, the
+# particles' move with the wall collisions and the velocity extrapolation; HEADERS are
+# included by them (and hashed too).
 SOURCES = tuple(
     pathlib.Path(__file__).with_name(name)
-    for name in ("hat_kernel.cc", "vcycle_kernel.cc", "particle_kernel.cc")
+    for name in (
+        "hat_kernel.cc",
+        "vcycle_kernel.cc",
+        "particle_kernel.cc",
+        "extrapolate_kernel.cc",
+    )
 )
 HEADERS = (pathlib.Path(__file__).with_name("two_threads.h"),)
 # -ffp-contract=off: no multiply-adds the source does not ask for, so the sums are the XLA
@@ -99,6 +111,8 @@ TARGETS = {
         "vcycle": "JaxflipVCycleF32",
         "mgpcg": "JaxflipMGPCGF32",
         "move": "JaxflipMoveParticlesF32",
+        "extrapolate": "JaxflipExtrapolateF32",
+        "mark_fluid": "JaxflipMarkFluidF32",
     },
     np.dtype(np.float64): {
         "splat": "JaxflipHatSplatF64",
@@ -107,6 +121,8 @@ TARGETS = {
         "vcycle": "JaxflipVCycleF64",
         "mgpcg": "JaxflipMGPCGF64",
         "move": "JaxflipMoveParticlesF64",
+        "extrapolate": "JaxflipExtrapolateF64",
+        "mark_fluid": "JaxflipMarkFluidF64",
     },
 }
 MAX_CHANNELS = 4
@@ -584,3 +600,115 @@ def _native_move_jvp(reference, attributes, primals, tangents):
     value = _native_move(reference, attributes, *primals)
     _, tangent = jax.jvp(reference, primals, tangents)
     return value, tangent
+
+
+EXTRAPOLATION_MAX_LAYERS = 253  # extrapolate_kernel.cc's kMaxLayers: a layer is one byte
+
+
+def extrapolate_component(values, valid, solid, layers: int, reference, with_valid=True):
+    """Velocity extrapolation of one face component, `reference(values, valid, solid)`, by
+    the compiled kernel (`extrapolate_kernel.cc`) where it takes the call.
+
+    Args:
+      values: face array [m/s], 1D to 3D, float32 or float64; valid, solid: bool arrays of
+        its shape (the faces with a trusted value; the faces neither read nor filled).
+      layers: how many layers to fill (0 to EXTRAPOLATION_MAX_LAYERS for the kernel).
+      reference: the XLA expression, returning (values, valid); it is lowered where the
+        kernel does not run (another platform, other dtypes or ranks, no library) and gives
+        the derivative everywhere.
+      with_valid: whether the valid mask after extrapolation is wanted; without it the
+        kernel skips writing it and None is returned in its place.
+
+    Returns: (values, valid) after extrapolation, the reference's bit for bit.
+    """
+    usable = (
+        values.dtype in TARGETS
+        and 1 <= values.ndim <= 3
+        and valid.dtype == jnp.bool_
+        and solid.dtype == jnp.bool_
+        and valid.shape == values.shape == solid.shape
+        and 0 <= int(layers) <= EXTRAPOLATION_MAX_LAYERS
+    )
+    reason = _registered() if usable else None
+    if not usable or reason is not None:
+        if reason is not None:
+            _warn_unavailable(reason)
+        result, result_valid = reference(values, valid, solid)
+        return result, (result_valid if with_valid else None)
+    result, result_valid = _native_extrapolate(
+        reference, (int(layers), bool(with_valid)), values, valid, solid
+    )
+    return result, (result_valid if with_valid else None)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _native_extrapolate(reference, attributes, values, valid, solid):
+    layers, with_valid = attributes
+    target = TARGETS[np.dtype(values.dtype)]["extrapolate"]
+
+    def kernel(values, valid, solid):
+        results = (
+            jax.ShapeDtypeStruct(values.shape, values.dtype),
+            # An empty mask tells the kernel not to write one.
+            jax.ShapeDtypeStruct(values.shape if with_valid else (0,), jnp.bool_),
+        )
+        # In place: the kernel fills the output buffer, which XLA shares with the input
+        # where nothing else reads the input afterwards (else it copies it first).
+        call = jax.ffi.ffi_call(
+            target, results, vmap_method="sequential", input_output_aliases={0: 0}
+        )
+        return tuple(call(values, valid, solid, layers=np.int64(layers)))
+
+    def expression(values, valid, solid):
+        result, result_valid = reference(values, valid, solid)
+        return result, (result_valid if with_valid else jnp.zeros((0,), jnp.bool_))
+
+    return jax.lax.platform_dependent(values, valid, solid, cpu=kernel, default=expression)
+
+
+@_native_extrapolate.defjvp
+def _native_extrapolate_jvp(reference, attributes, primals, tangents):
+    # As for the transfers: the value from the kernel, the tangent from the XLA expression.
+    value = _native_extrapolate(reference, attributes, *primals)
+    _, (tangent, _) = jax.jvp(reference, primals, tangents)
+    mask_tangent = np.zeros(value[1].shape, jax.dtypes.float0)
+    return value, (tangent, mask_tangent)
+
+
+def mark_fluid(x, alive, solid, config: Config, reference) -> jnp.ndarray:
+    """The fluid cells, `reference(x, alive, solid)` (`surface.mark_fluid`'s expression), by
+    the compiled kernel (`particle_kernel.cc`) where it takes the call.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool; solid: [*shape] bool cells.
+      reference: the XLA expression; it is lowered where the kernel does not run
+        (Config.transfer_kernels == "xla", another platform, other dtypes, no library).
+
+    Returns: [*shape] bool, the reference's exactly. A mask has no derivative: the positions
+    enter as constants.
+    """
+    usable = (
+        config.transfer_kernels == "native"
+        and x.dtype in TARGETS
+        and x.ndim == 2
+        and x.shape[1] == config.dim
+        and alive.dtype == jnp.bool_
+        and solid.dtype == jnp.bool_
+        and solid.shape == tuple(config.shape)
+    )
+    reason = _registered() if usable else None
+    if not usable or reason is not None:
+        if reason is not None:
+            _warn_unavailable(reason)
+        return reference(x, alive, solid)
+    x = jax.lax.stop_gradient(x)
+    target = TARGETS[np.dtype(x.dtype)]["mark_fluid"]
+
+    def kernel(x, alive, solid):
+        call = jax.ffi.ffi_call(
+            target, jax.ShapeDtypeStruct(solid.shape, jnp.bool_), vmap_method="sequential"
+        )
+        origin = np.asarray(config.origin, np.float64)
+        return call(x, alive, solid, origin=origin, dx=np.float64(config.dx))
+
+    return jax.lax.platform_dependent(x, alive, solid, cpu=kernel, default=reference)

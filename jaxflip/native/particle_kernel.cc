@@ -18,8 +18,11 @@
 // rounding: XLA normalises the normal with the CPU's approximate reciprocal square root and
 // two Newton steps, this kernel with a square root and a division. Only values are computed
 // here; jaxflip/native gives the call the derivative of the pure-JAX reference.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
+#include <type_traits>
 
 #include "two_threads.h"
 #include "xla/ffi/api/ffi.h"
@@ -186,7 +189,107 @@ ffi::Error move_call(ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
   return ffi::Error::Success();
 }
 
+// The fluid cells, `surface.mark_fluid`: a cell is fluid where a live particle with a
+// finite position lies in it and it is not solid. A particle's cell is the XLA
+// expression's, clip(floor((x - origin) / dx), 0, shape - 1) per axis, computed as XLA
+// computes it: its simplifier turns the division by the constant dx into a product with
+// 1 / dx, rounded in the array's type; the clamp comes before the conversion to an integer,
+// where XLA's saturating conversion and clip put it too. So the cells are XLA's exactly.
+// Blocks of kMarkBlock particles: their cells first, in a loop of selects (it vectorises),
+// then the marks, one store per particle; -1 for a particle that is not counted.
+constexpr int64_t kMarkBlock = 256;
+
+template <typename T, int D>
+void mark_all(const T* x, const bool* alive, const bool* solid, int64_t points,
+              const T* origin, T dx, const int64_t* shape, int64_t cells, bool* fluid) {
+  std::fill(fluid, fluid + cells, false);
+  const T inverse_dx = T(1) / dx;
+  int32_t stride[D];
+  T top[D];
+  stride[D - 1] = 1;
+  for (int k = D - 2; k >= 0; --k) stride[k] = stride[k + 1] * static_cast<int32_t>(shape[k + 1]);
+  for (int k = 0; k < D; ++k) top[k] = T(shape[k] - 1);
+  int32_t cell[kMarkBlock];
+  for (int64_t begin = 0; begin < points; begin += kMarkBlock) {
+    const int64_t count = std::min(kMarkBlock, points - begin);
+    const T* xb = x + begin * D;
+    const bool* ab = alive + begin;
+    for (int64_t p = 0; p < count; ++p) cell[p] = ab[p];  // 32-bit lanes below
+    for (int64_t p = 0; p < count; ++p) {
+      bool counted = cell[p] != 0;
+      int32_t index = 0;
+      for (int k = 0; k < D; ++k) {
+        const T position = xb[p * D + k];
+        // |x| <= max is false for NaN and +-inf: the finite test, as a select.
+        counted = counted & (std::abs(position) <= std::numeric_limits<T>::max());
+        T i = std::floor((position - origin[k]) * inverse_dx);
+        i = i < T(0) ? T(0) : i;
+        i = i > top[k] ? top[k] : i;
+        i = counted ? i : T(0);
+        index += static_cast<int32_t>(i) * stride[k];  // int32, as XLA's cell index
+      }
+      cell[p] = counted ? index : -1;
+    }
+    for (int64_t p = 0; p < count; ++p) {
+      if (cell[p] >= 0) fluid[cell[p]] = true;
+    }
+  }
+  // As bytes (a bool is 0 or 1), so that the loop vectorises.
+  auto* marks = reinterpret_cast<uint8_t*>(fluid);
+  const auto* walls = reinterpret_cast<const uint8_t*>(solid);
+  for (int64_t c = 0; c < cells; ++c) marks[c] = marks[c] & (walls[c] ^ 1);
+}
+
+template <ffi::DataType DT>
+ffi::Error mark_call(ffi::Buffer<DT> x, ffi::Buffer<ffi::PRED> alive,
+                     ffi::Buffer<ffi::PRED> solid, ffi::Result<ffi::Buffer<ffi::PRED>> fluid,
+                     ffi::Span<const double> origin, double dx) {
+  using T = ffi::NativeType<DT>;
+  const auto xd = x.dimensions();
+  const auto cells = solid.dimensions();
+  const int dim = static_cast<int>(cells.size());
+  if (xd.size() != 2 || (dim != 2 && dim != 3) || xd[1] != dim) {
+    return ffi::Error::InvalidArgument("mark kernel: x is [N, d] and solid d-dimensional, d 2 or 3");
+  }
+  if (alive.element_count() != static_cast<size_t>(xd[0]) ||
+      fluid->element_count() != solid.element_count() ||
+      static_cast<int>(origin.size()) != dim) {
+    return ffi::Error::InvalidArgument("mark kernel: alive [N], fluid shaped like solid, d origins");
+  }
+  T lo[3];
+  int64_t shape[3];
+  for (int k = 0; k < dim; ++k) {
+    lo[k] = static_cast<T>(origin[k]);
+    shape[k] = cells[k];
+  }
+  const auto run = [&](auto d) {
+    mark_all<T, decltype(d)::value>(x.typed_data(), alive.typed_data(), solid.typed_data(),
+                                    xd[0], lo, static_cast<T>(dx), shape,
+                                    static_cast<int64_t>(solid.element_count()),
+                                    fluid->typed_data());
+  };
+  if (dim == 2) {
+    run(std::integral_constant<int, 2>{});
+  } else {
+    run(std::integral_constant<int, 3>{});
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+#define JAXFLIP_MARK(name, DT)                                              \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, mark_call<DT>,                        \
+                                ffi::Ffi::Bind()                            \
+                                    .Arg<ffi::Buffer<DT>>()                 \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()          \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()          \
+                                    .Ret<ffi::Buffer<ffi::PRED>>()          \
+                                    .Attr<ffi::Span<const double>>("origin") \
+                                    .Attr<double>("dx"));
+
+JAXFLIP_MARK(JaxflipMarkFluidF32, ffi::F32)
+JAXFLIP_MARK(JaxflipMarkFluidF64, ffi::F64)
 
 #define JAXFLIP_MOVE(name, DT)                                              \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, move_call<DT>,                        \
