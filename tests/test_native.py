@@ -518,12 +518,16 @@ def test_the_extrapolation_kernel_vmaps_and_leaves_other_cases_to_xla(rng):
         expected = reference(values[b], valid[b], solid[b])
         np.testing.assert_array_equal(batched[0][b], expected[0])
         np.testing.assert_array_equal(batched[1][b], expected[1])
-    # More layers than a byte counts, and integer values: the expression itself.
+    # More layers than a byte counts, or values in float16: the expression itself.
     many = _extrapolation_reference(native.EXTRAPOLATION_MAX_LAYERS + 1)
-    ours = native.extrapolate_component(values[0], valid[0], solid[0], 254, many)
-    text = jax.jit(lambda v: native.extrapolate_component(v, valid[0], solid[0], 254, many)[0])
-    assert "Extrapolate" not in text.lower(values[0]).as_text()
-    np.testing.assert_array_equal(ours[0], many(values[0], valid[0], solid[0])[0])
+    for case, n in ((values[0], 254), (values[0].astype(jnp.float16), 2)):
+        reference = many if n == 254 else _extrapolation_reference(n)
+
+        def call(v, n=n, reference=reference):
+            return native.extrapolate_component(v, valid[0], solid[0], n, reference)[0]
+
+        assert "Extrapolate" not in jax.jit(call).lower(case).as_text()
+        np.testing.assert_array_equal(call(case), reference(case, valid[0], solid[0])[0])
 
 
 @pytest.mark.parametrize("dim", [2, 3])

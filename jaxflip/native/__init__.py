@@ -1,5 +1,5 @@
-"""Compiled CPU kernels for the particle transfers, the pressure solve and the particles'
-move, with XLA's derivatives.
+"""Compiled CPU kernels for the particle transfers, the pressure solve, the particles' move,
+the fluid mark and the velocity extrapolation, with XLA's derivatives.
 
 Four sources (and a shared header, `two_threads.h`), built into one library:
 
@@ -14,7 +14,9 @@ Four sources (and a shared header, `two_threads.h`), built into one library:
   of the 3D step (performance.md, section 12).
 - `particle_kernel.cc`, the end of a substep's advection: x + u dt on the live particles,
   then the wall collisions (`collide.advance_and_collide_walls`), one pass over the
-  particles where XLA made four to six (performance.md, section 20).
+  particles where XLA made four to six (performance.md, section 20); and the fluid mark
+  (`surface.mark_fluid`), one pass over the particles where XLA made five to six
+  (section 29).
 - `extrapolate_kernel.cc`, the velocity extrapolation into the air
   (`extrapolate.extrapolate_component`), all layers of a face component in one call, in
   place and only on the rows near the liquid, where XLA makes four to six passes over the
@@ -42,6 +44,8 @@ How they are used:
   `extrapolate_component(values, valid, solid, layers, reference)` the extrapolation, each
   with the derivative of the XLA expression (the caller's `reference`), as for the
   transfers; the extrapolation's values are the expression's bit for bit.
+  `mark_fluid(x, alive, solid, config, reference)` gives the expression's cells exactly
+  (a mask: no derivative).
 - The library is compiled on first use with the system C++ compiler (`$CXX`, else `c++`)
   against jaxlib's XLA FFI headers, into `$JAXFLIP_CACHE_DIR` (default `~/.cache/jaxflip`)
   for this CPU, keyed by a hash of the sources, the flags, the jaxlib version and the CPU's

@@ -27,7 +27,10 @@
 //   so values are updated in place too: whatever order the faces of a layer are visited
 //   in, every read sees the value it would have seen before the layer.
 // - Per row (the last axis), the first layer in which it holds an ok face; a layer visits
-//   a row only if it or one of its neighbouring rows held one before this layer.
+//   a row only if it or one of its neighbouring rows held one before this layer, and if it
+//   held a face to fill at the start.
+// - With AVX2, a float row goes in chunks of 8 faces (`fill_chunk`); otherwise, and for
+//   float64, face by face.
 // Only values are computed here; jaxflip/native gives the call the derivative of the
 // pure-JAX reference.
 #include <algorithm>
