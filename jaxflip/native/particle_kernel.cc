@@ -1,5 +1,6 @@
-// The particles' move through the advection velocity and their collision with the domain
-// walls as one XLA FFI custom call for the CPU: jaxflip/collide.py's
+// Two XLA FFI custom calls for the CPU that make one pass over the particles: the fluid
+// mark (`mark_call`, surface.mark_fluid; see its comment), and the particles' move through
+// the advection velocity with their collision with the domain walls: jaxflip/collide.py's
 // `advance_and_collide_walls` (x <- x + dt u on live particles, then `collide_walls`) in one
 // pass over the particles. XLA:CPU ran that as four to six loops over the [N, d] arrays,
 // each re-reading them, and their reductions over the short axis d did not vectorise:
