@@ -244,6 +244,18 @@ def _warn_unavailable(reason: str) -> None:
         )
 
 
+def _kernel_runs(usable: bool) -> bool:
+    """Whether a kernel takes a call that it can compute (`usable`): the library must be
+    built and registered too; where it is not, warns once and the caller lowers XLA."""
+    if not usable:
+        return False
+    reason = _registered()
+    if reason is not None:
+        _warn_unavailable(reason)
+        return False
+    return True
+
+
 def reference(kind: str, x, data, config: Config, lattice_shape, offset) -> jnp.ndarray:
     """The XLA expression: `grid.scatter` ("splat") or `grid.gather` ("gather") with the hat
     stencil of `x` on the lattice."""
@@ -393,11 +405,7 @@ def _dispatch(kind, x, data, config, lattices):
             and {a.dtype for a in arrays} == {x.dtype}
         )
     usable = usable and config.transfer_kernels == "native" and x.dtype in TARGETS
-    if not usable:
-        return _reference_many(kind, x, data, config, lattices)
-    reason = _registered()
-    if reason is not None:
-        _warn_unavailable(reason)
+    if not _kernel_runs(usable):
         return _reference_many(kind, x, data, config, lattices)
     return _native(kind, x, data, config, lattices)
 
@@ -449,13 +457,7 @@ def _native_jvp(kind, config, lattices, primals, tangents):
 def _solver_kernel_takes(r) -> bool:
     """Whether the V-cycle kernel can run on `r`: float32/64, rows of at most `MAX_ROW`
     cells, and the library usable (warns once where it could not be built)."""
-    if np.dtype(r.dtype) not in TARGETS or r.shape[-1] > MAX_ROW:
-        return False
-    reason = _registered()
-    if reason is not None:
-        _warn_unavailable(reason)
-        return False
-    return True
+    return _kernel_runs(np.dtype(r.dtype) in TARGETS and r.shape[-1] <= MAX_ROW)
 
 
 def v_cycle(r, levels, sweeps: int, coarse_sweeps: int, omega: float, default):
@@ -567,11 +569,7 @@ def move_particles(x, u, v, alive, dt, damping, friction, bounds, response: str,
         and {a.dtype for a in (x, u, v, *scalars)} == {x.dtype}
         and alive.dtype == jnp.bool_
     )
-    if not usable:
-        return reference(x, u, v, alive, *scalars)
-    reason = _registered()
-    if reason is not None:
-        _warn_unavailable(reason)
+    if not _kernel_runs(usable):
         return reference(x, u, v, alive, *scalars)
     low, high = (tuple(float(b) for b in bound) for bound in bounds)
     return _native_move(reference, (low, high, RESPONSES[response]), x, u, v, alive, *scalars)
@@ -633,15 +631,11 @@ def extrapolate_component(values, valid, solid, layers: int, reference, with_val
         and valid.shape == values.shape == solid.shape
         and 0 <= int(layers) <= EXTRAPOLATION_MAX_LAYERS
     )
-    reason = _registered() if usable else None
-    if not usable or reason is not None:
-        if reason is not None:
-            _warn_unavailable(reason)
+    if _kernel_runs(usable):
+        attributes = (int(layers), bool(with_valid))
+        result, result_valid = _native_extrapolate(reference, attributes, values, valid, solid)
+    else:
         result, result_valid = reference(values, valid, solid)
-        return result, (result_valid if with_valid else None)
-    result, result_valid = _native_extrapolate(
-        reference, (int(layers), bool(with_valid)), values, valid, solid
-    )
     return result, (result_valid if with_valid else None)
 
 
@@ -700,10 +694,7 @@ def mark_fluid(x, alive, solid, config: Config, reference) -> jnp.ndarray:
         and solid.dtype == jnp.bool_
         and solid.shape == tuple(config.shape)
     )
-    reason = _registered() if usable else None
-    if not usable or reason is not None:
-        if reason is not None:
-            _warn_unavailable(reason)
+    if not _kernel_runs(usable):
         return reference(x, alive, solid)
     x = jax.lax.stop_gradient(x)
     target = TARGETS[np.dtype(x.dtype)]["mark_fluid"]
