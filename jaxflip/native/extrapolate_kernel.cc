@@ -252,15 +252,22 @@ ffi::Error extrapolate_call(ffi::Buffer<DT> values, ffi::Buffer<ffi::PRED> valid
   std::fill(outside_flags, outside_flags + 2 * (n + 2), kSolid);
   std::fill(outside_values, outside_values + 2 * (n + 2), T(0));
 
-  const bool* ok = valid.typed_data();
-  const bool* wall = solid.typed_data();
+  // The masks as bytes (XLA's PRED is one byte, 0 or 1), so that the pass over the faces
+  // is plain byte arithmetic, which GCC vectorises (as bools it stayed scalar: it does not
+  // vectorise their negation). Per face: solid 1 -> kSolid; else valid 1 -> 0, 0 -> kEmpty.
+  const auto* __restrict ok = reinterpret_cast<const uint8_t*>(valid.typed_data());
+  const auto* __restrict wall = reinterpret_cast<const uint8_t*>(solid.typed_data());
+  uint8_t* __restrict bytes_out = f;
   for (int64_t r = 0; r < rows; ++r) {
     uint8_t any_source = 0, any_empty = 0;
     for (int64_t j = r * n; j < (r + 1) * n; ++j) {
-      const bool source = ok[j] & !wall[j];
-      f[j] = wall[j] ? kSolid : (source ? uint8_t{0} : kEmpty);
-      any_source |= static_cast<uint8_t>(source);
-      any_empty |= static_cast<uint8_t>(!source & !wall[j]);
+      const uint8_t open_face = wall[j] ^ uint8_t{1};
+      const uint8_t source = ok[j] & open_face;
+      const uint8_t empty = open_face & (source ^ uint8_t{1});
+      // kSolid - 254 * source + empty: 254 on a wall, 0 on a source, 255 on an empty face.
+      bytes_out[j] = static_cast<uint8_t>(kSolid - 254 * source + empty);
+      any_source |= source;
+      any_empty |= empty;
     }
     first_ok[r] = any_source ? 0 : kEmpty;
     open[r] = any_empty;

@@ -54,6 +54,9 @@ struct Lattices {
 // walks the block's corners. For the MAC gather at 3D 64^3 this measured about twice as
 // fast as one point's stencil at a time (experiments/results/performance.md, row 24).
 constexpr int kBlock = 64;
+// Node indices along one axis are 32-bit (`BlockAxes`); 2^30 leaves room for a float32
+// n - 1 that rounds up.
+constexpr int64_t kMaxAxisNodes = int64_t{1} << 30;
 
 template <typename T, int D>
 struct Block {
@@ -62,10 +65,14 @@ struct Block {
 };
 
 // Per axis and placement, each point's lower node b = min(floor(s), n - 2) and fraction
-// f = s - b of s = clip(t - offset, 0, n - 1), t = (x - origin) / dx.
+// f = s - b of s = clip(t - offset, 0, n - 1), t = (x - origin) / dx. b is 32-bit: AVX2
+// converts floats to 32-bit integers 8 at a time but has no conversion to 64-bit ones, and
+// with int64 the loop that computes b and f stayed scalar: G2P and the advection's gather
+// took ~1.4 times as long (performance.md, section 31). An axis has at most 2^30 nodes
+// (`read_lattices` checks).
 template <typename T, int D>
 struct BlockAxes {
-  int64_t lower[D][2][kBlock];
+  int32_t lower[D][2][kBlock];
   T fraction[D][2][kBlock];
 };
 
@@ -78,7 +85,7 @@ inline void block_axes(const T* __restrict x, int count, const T* origin, T dx,
     for (int v = 0; v < lats.placements; ++v) {
       const T offset = lats.offset[k][v];
       const T top = static_cast<T>(lats.n[k][v] - 1);
-      const int64_t top_lower = lats.n[k][v] - 2;
+      const auto top_lower = static_cast<int32_t>(lats.n[k][v] - 2);
       for (int p = 0; p < count; ++p) {
         T s = t[p] - offset;
         // Written so that NaN lands on 0 (both comparisons false): every index stays in
@@ -86,7 +93,7 @@ inline void block_axes(const T* __restrict x, int count, const T* origin, T dx,
         s = s > T(0) ? s : T(0);
         s = s < top ? s : top;
         // s >= 0, so truncation is floor (std::floor is a libm call without SSE4.1).
-        int64_t lower = static_cast<int64_t>(s);
+        int32_t lower = static_cast<int32_t>(s);
         lower = lower < top_lower ? lower : top_lower;
         a->fraction[k][v][p] = s - static_cast<T>(lower);
         a->lower[k][v][p] = lower;
@@ -106,7 +113,7 @@ inline void block_corners(const BlockAxes<T, D>& a, int count, const Lattices<T>
   for (int p = 0; p < count; ++p) base[p] = 0;
   for (int k = 0; k < D; ++k) {
     const int64_t stride = lats.lat[l].stride[k];
-    const int64_t* lower = a.lower[k][placement[k]];
+    const int32_t* lower = a.lower[k][placement[k]];
     for (int p = 0; p < count; ++p) base[p] += lower[p] * stride;
   }
   for (int c = 0; c < (1 << D); ++c) {
@@ -325,6 +332,9 @@ ffi::Error read_lattices(int dim, int count, ffi::Span<const int64_t> shape,
     for (int k = dim - 1; k >= 0; --k) {
       const int64_t n = shape[l * dim + k];
       if (n < 2) return ffi::Error::InvalidArgument("hat kernel: >= 2 nodes per axis");
+      if (n > kMaxAxisNodes) {
+        return ffi::Error::InvalidArgument("hat kernel: at most 2^30 nodes per axis");
+      }
       lat.n[k] = n;
       lat.stride[k] = lat.nodes;
       lat.nodes *= n;
