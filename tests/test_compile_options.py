@@ -6,11 +6,14 @@ in conftest's XLA_FLAGS); users get the default ones. Here each program is compi
 in this process (a per-program compiler option overrides the flag) and the results compared:
 
 - on the default path (the compiled transfer kernels, either free surface, 2D and 3D,
-  float32 and float64, and a gradient) they agree bit for bit, so the other tests' numbers
-  are the numbers users get;
+  float32 and float64) they agree bit for bit, so the other tests' numbers are the numbers
+  users get;
 - XLA's own G2P gather (the `transfer_kernels="xla"` fallback, and APIC's G2P) rounds
   differently: 1-4 ulp in one G2P, ~3e-16 m after 10 float64 steps. There the check is that
   the difference stays at rounding level.
+- so does a gradient, which runs XLA's own gathers and scatters (the kernels' derivatives
+  are the XLA expressions'): bit for bit on the earlier AVX2 hosts, 1 ulp apart (2.3e-16
+  relative, dL/dg_x) on an AVX-512 host.
 """
 
 import os
@@ -89,7 +92,7 @@ def test_a_float32_rollout_is_the_same_with_the_default_emitters(dim, resolution
         _assert_bitwise_equal(suite, users)
 
 
-def test_a_rollout_gradient_is_the_same_with_the_default_emitters(rng):
+def test_a_rollout_gradient_differs_between_the_emitters_by_rounding_at_most(rng):
     scene = jaxflip.scenes.dam_break(dim=2, resolution=12, cg_tol=1e-13)
     step = jaxflip.make_step(scene.config)
     w = jnp.asarray(rng.normal(size=scene.state.x.shape))
@@ -100,4 +103,6 @@ def test_a_rollout_gradient_is_the_same_with_the_default_emitters(rng):
 
     suite, users = _both_ways(jax.grad(loss), scene.params)
     assert np.all(np.isfinite(np.asarray(suite.gravity)))
-    _assert_bitwise_equal(suite, users)
+    assert float(jnp.linalg.norm(suite.gravity)) > 1e-3  # a gradient that means something
+    for ours, theirs in zip(jax.tree_util.tree_leaves(suite), jax.tree_util.tree_leaves(users)):
+        np.testing.assert_allclose(ours, theirs, rtol=1e-13, atol=1e-18)  # measured 2.3e-16
