@@ -25,6 +25,13 @@ Four sources (and a shared header, `two_threads.h`), built into one library:
   place and only on the rows near the liquid, where XLA makes four to six passes over the
   whole array per layer (performance.md, section 29).
 
+Two threads: the passes over the particles (P2G, G2P and the RK2 sample, the move) from
+8,192 particles, and the solve's passes from 16,384 solved cells, are split between the
+calling thread and a task on XLA's intra-op pool (the FFI's `ThreadPool`; `two_threads.h`
+and the solve's `Team`). A std::thread per call had cost ~50 us; on the pool the split pays
+at 16k-25k particles too (performance.md, section 35). The results do not depend on which
+thread runs which half.
+
 How they are used:
 
 - `splat(x, values, config, lattice_shape, offset)` is `grid.scatter(values,

@@ -234,8 +234,8 @@ std::vector<T>& second_buffer(int l) {
 // second's buffer back in: at 3D 64^3 these two full passes over the three face lattices
 // (6.4 MB) had run on one thread (performance.md, section 33).
 template <typename T, int D, int C, typename Source>
-void splat_rows(const T* x, const Source& source, int64_t points, const T* origin, T dx,
-                const Lattices<T>& lats, T* const* out) {
+void splat_rows(ffi::ThreadPool& pool, const T* x, const Source& source, int64_t points,
+                const T* origin, T dx, const Lattices<T>& lats, T* const* out) {
   T* second[3];
   int64_t low[3], high[3];  // the nodes the second part writes
   const bool two_parts = points >= 2 * kMinPointsPerThread;  // as over_two_threads decides
@@ -255,9 +255,8 @@ void splat_rows(const T* x, const Source& source, int64_t points, const T* origi
     low[l] = lats.lat[l].nodes;
     high[l] = -1;
   }
-  const bool split = over_two_threads(points, [&](int64_t begin, int64_t end, int part) {
+  const bool split = over_two_threads(pool, points, [&](int64_t begin, int64_t end, int part) {
     if (part == 0) {
-      // Where no second thread could be had, part 0 takes all the points: zeroed here too.
       if (two_parts) zero_results();
       splat_range<T, D, C>(x, source, begin, end, origin, dx, lats, out, nullptr, nullptr);
     } else {
@@ -271,7 +270,7 @@ void splat_rows(const T* x, const Source& source, int64_t points, const T* origi
     const int64_t written = high[l] >= low[l] ? (high[l] + 1 - low[l]) * C : 0;
     start[l + 1] = start[l] + written;
   }
-  over_two_threads(start[lats.count], [&](int64_t begin, int64_t end, int) {
+  over_two_threads(pool, start[lats.count], [&](int64_t begin, int64_t end, int) {
     for (int l = 0; l < lats.count; ++l) {
       const int64_t first = std::max(begin, start[l]), last = std::min(end, start[l + 1]);
       if (first >= last) continue;
@@ -292,9 +291,9 @@ void splat_rows(const T* x, const Source& source, int64_t points, const T* origi
 // compiler must assume may alias the fields, chains every corner through a store and a
 // reload). Points are independent, so two threads take one half each.
 template <typename T, int D, int C>
-void gather_rows(const T* x, const T* const* fields, int64_t points, const T* origin, T dx,
-                 const Lattices<T>& lats, T* out) {
-  over_two_threads(points, [&](int64_t begin, int64_t end, int) {
+void gather_rows(ffi::ThreadPool& pool, const T* x, const T* const* fields, int64_t points,
+                 const T* origin, T dx, const Lattices<T>& lats, T* out) {
+  over_two_threads(pool, points, [&](int64_t begin, int64_t end, int) {
     Block<T, D> st;
     BlockAxes<T, D> axes;
     const int stride = lats.count;
@@ -447,9 +446,10 @@ ffi::Error read_results(ffi::RemainingRets& outs, const Lattices<ffi::NativeType
 // Splat of values [N, C] onto one lattice ([nodes, C]), or, with `count` lattices
 // (`RemainingRets`, one per lattice), of values [N, count, C] onto lattice l's [nodes_l, C].
 template <ffi::DataType DT>
-ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingRets outs,
-                      ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
-                      ffi::Span<const double> offset, double dx) {
+ffi::Error splat_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> values,
+                      ffi::RemainingRets outs, ffi::Span<const int64_t> shape,
+                      ffi::Span<const double> origin, ffi::Span<const double> offset,
+                      double dx) {
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(outs.size());
   Geometry<T> g;
@@ -471,7 +471,7 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
   return with_sizes(g.dim, channels, [&](auto d, auto c) {
     constexpr int C = decltype(c)::value;
     const RowValues<T, C> source{values.typed_data(), static_cast<int64_t>(count) * C};
-    splat_rows<T, decltype(d)::value, C>(x.typed_data(), source, points, g.origin,
+    splat_rows<T, decltype(d)::value, C>(pool, x.typed_data(), source, points, g.origin,
                                          static_cast<T>(dx), lats, out);
   });
 }
@@ -479,7 +479,7 @@ ffi::Error splat_call(ffi::Buffer<DT> x, ffi::Buffer<DT> values, ffi::RemainingR
 // Interpolation of one field [nodes, C] at the points ([N, C]), or of `count` fields
 // (`RemainingArgs`, one per lattice, each [nodes_l, C]) into [N, C, count].
 template <ffi::DataType DT>
-ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
+ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingArgs fields,
                        ffi::Result<ffi::Buffer<DT>> out, ffi::Span<const int64_t> shape,
                        ffi::Span<const double> origin, ffi::Span<const double> offset,
                        double dx) {
@@ -514,14 +514,14 @@ ffi::Error gather_call(ffi::Buffer<DT> x, ffi::RemainingArgs fields,
   }
   return with_sizes(g.dim, channels, [&](auto d, auto c) {
     gather_rows<T, decltype(d)::value, decltype(c)::value>(
-        x.typed_data(), data, points, g.origin, static_cast<T>(dx), lats, out->typed_data());
+        pool, x.typed_data(), data, points, g.origin, static_cast<T>(dx), lats, out->typed_data());
   });
 }
 
 // P2G's splat of the live points' velocities v [N, count] onto `count` lattices (the d
 // face lattices): lattice l gets (sum_p w v[p][l], sum_p w) as [nodes_l, 2] (`LiveVelocity`).
 template <ffi::DataType DT>
-ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+ffi::Error splat_velocity_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                                ffi::Buffer<ffi::PRED> alive, ffi::RemainingRets outs,
                                ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
                                ffi::Span<const double> offset, double dx) {
@@ -546,7 +546,7 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
   return with_sizes(g.dim, 2, [&](auto d, auto) {  // (momentum, weight): 2 channels
     constexpr int D = decltype(d)::value;
     const LiveVelocity<T, D> source{x.typed_data(), v.typed_data(), alive.typed_data(), count};
-    splat_rows<T, D, 2>(x.typed_data(), source, points, g.origin, static_cast<T>(dx), lats,
+    splat_rows<T, D, 2>(pool, x.typed_data(), source, points, g.origin, static_cast<T>(dx), lats,
                         out);
   });
 }
@@ -564,12 +564,14 @@ ffi::Error splat_velocity_call(ffi::Buffer<DT> x, ffi::Buffer<DT> v,
 #define JAXFLIP_HAT_SPLAT(name, DT)                                                   \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_call<DT>,                                 \
                                 ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .RemainingRets() JAXFLIP_HAT_ATTRS);
 #define JAXFLIP_HAT_GATHER(name, DT)                                                  \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_call<DT>,                                \
                                 ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .RemainingArgs()                                  \
                                     .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
@@ -582,6 +584,7 @@ JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
 #define JAXFLIP_HAT_SPLAT_VELOCITY(name, DT)                                          \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_velocity_call<DT>,                        \
                                 ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .Arg<ffi::Buffer<ffi::PRED>>()                    \

@@ -124,16 +124,17 @@ void move_range(const T* __restrict x, const T* __restrict u, const T* __restric
 }
 
 template <typename T, int D, Response R>
-void move_all(const T* x, const T* u, const T* v, const bool* alive, int64_t points, T dt,
-              T damping, T friction, const T* low, const T* high, T* x_out, T* v_out) {
-  jaxflip::over_two_threads(points, [&](int64_t begin, int64_t end, int) {
+void move_all(ffi::ThreadPool& pool, const T* x, const T* u, const T* v, const bool* alive,
+              int64_t points, T dt, T damping, T friction, const T* low, const T* high,
+              T* x_out, T* v_out) {
+  jaxflip::over_two_threads(pool, points, [&](int64_t begin, int64_t end, int) {
     move_range<T, D, R>(x, u, v, alive, begin, end, dt, damping, friction, low, high, x_out,
                         v_out);
   });
 }
 
 template <ffi::DataType DT>
-ffi::Error move_call(ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
+ffi::Error move_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
                      ffi::Buffer<ffi::PRED> alive, ffi::Buffer<DT> dt, ffi::Buffer<DT> damping,
                      ffi::Buffer<DT> friction, ffi::Result<ffi::Buffer<DT>> x_out,
                      ffi::Result<ffi::Buffer<DT>> v_out, ffi::Span<const double> low,
@@ -174,7 +175,7 @@ ffi::Error move_call(ffi::Buffer<DT> x, ffi::Buffer<DT> u, ffi::Buffer<DT> v,
   const T fric = friction.typed_data()[0];
   auto run = [&](auto d, auto r) {
     move_all<T, decltype(d)::value, decltype(r)::value>(
-        x.typed_data(), u.typed_data(), v.typed_data(), alive.typed_data(), points, step,
+        pool, x.typed_data(), u.typed_data(), v.typed_data(), alive.typed_data(), points, step,
         damp, fric, lo, hi, x_out->typed_data(), v_out->typed_data());
   };
   auto for_dim = [&](auto d) {
@@ -468,6 +469,7 @@ JAXFLIP_MARK(JaxflipMarkFluidF64, ffi::F64)
 #define JAXFLIP_MOVE(name, DT)                                              \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, move_call<DT>,                        \
                                 ffi::Ffi::Bind()                            \
+                                    .Ctx<ffi::ThreadPool>()                 \
                                     .Arg<ffi::Buffer<DT>>()                 \
                                     .Arg<ffi::Buffer<DT>>()                 \
                                     .Arg<ffi::Buffer<DT>>()                 \

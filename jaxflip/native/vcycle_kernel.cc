@@ -21,7 +21,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
-#include <system_error>
+#include <memory>
 #include <thread>
 #include <type_traits>
 #include <vector>
@@ -34,44 +34,54 @@ namespace {
 
 // Passes over a level's solved cells split between two threads from this many solved
 // cells; passes over all of a level's cells (the zeroing at the start of a call) from
-// kParallelRowCells cells. Below that a pass takes ~10-20 us, less than a thread's start
-// and the handing over of chunks (performance.md, section 27).
+// kParallelRowCells cells. Below that a pass takes ~10-20 us, and splitting it from 2,048
+// cells made the 2D 128^2 step slower (performance.md, sections 27 and 35).
 constexpr int64_t kParallelCells = 16384;
 constexpr int64_t kParallelRowCells = 131072;
 
 // ---------------------------------------------------------------------------------------
-// Two threads for the passes of one call. The calling thread and one worker claim chunks of
-// a pass from one atomic word holding (pass number, chunk count, next chunk), so a worker that
-// is slow to start, or never starts, only means the caller does more chunks itself; the
-// caller returns from a pass once every chunk of it is done.
+// Two threads for the passes of one call. The calling thread and a helper, a task on one of
+// XLA's intra-op threads, claim chunks of a pass from one atomic word holding (pass number,
+// chunk count, next chunk), so a helper that is slow to start, or never starts, only means
+// the caller does more chunks itself; the caller returns from a pass once every chunk of it
+// is done. XLA may run the task late, or not in parallel at all: at the end of the call the
+// team takes a task that has not started back (it then returns without touching the team),
+// or waits for a running one to leave its loop.
 class Team {
  public:
-  Team() = default;
+  explicit Team(ffi::ThreadPool& pool) : pool_(pool) {}
   Team(const Team&) = delete;
   Team& operator=(const Team&) = delete;
   ~Team() {
-    if (worker_.joinable()) {
-      stop_.store(true, std::memory_order_release);
-      worker_.join();
+    if (!started_) return;
+    stop_.store(true, std::memory_order_release);
+    int expected = kWaiting;
+    if (helper_->compare_exchange_strong(expected, kTakenBack, std::memory_order_acq_rel)) {
+      return;
     }
+    while (helper_->load(std::memory_order_acquire) != kLeft) std::this_thread::yield();
   }
 
   void start() {
-    started_ = true;  // once: where no thread can be had, the caller does every chunk
-    try {
-      worker_ = std::thread([this] { work(); });
-    } catch (const std::system_error&) {
-      // No thread to be had: the caller does every chunk.
-    }
+    started_ = true;  // once per call
+    helper_ = std::make_shared<std::atomic<int>>(kWaiting);
+    pool_.Schedule([helper = helper_, team = this] {
+      int expected = kWaiting;
+      if (!helper->compare_exchange_strong(expected, kWorking, std::memory_order_acq_rel)) {
+        return;  // taken back: the call has ended, and `team` is gone
+      }
+      team->work();
+      helper->store(kLeft, std::memory_order_release);
+    });
   }
 
-  // Calls f(chunk) for chunk in [0, chunks), on both threads when the worker runs.
-  // The worker starts with the first pass of two or more chunks: a call whose passes are
-  // all small never starts a thread.
+  // Calls f(chunk) for chunk in [0, chunks), on both threads once the helper runs.
+  // The helper is scheduled with the first pass of two or more chunks: a call whose passes
+  // are all small never asks XLA for a thread.
   template <typename F>
   void run(int64_t chunks, const F& f) {
     if (chunks >= 2 && !started_) start();
-    if (!worker_.joinable() || chunks < 2) {
+    if (chunks < 2) {
       for (int64_t c = 0; c < chunks; ++c) f(c);
       return;
     }
@@ -131,11 +141,13 @@ class Team {
   static constexpr uint64_t kPassMask = (uint64_t{1} << 16) - 1;
   std::atomic<uint64_t> claim_{0};
   std::atomic<int64_t> done_{0};
+  enum : int { kWaiting = 0, kWorking = 1, kLeft = 2, kTakenBack = 3 };
+  ffi::ThreadPool& pool_;
+  std::shared_ptr<std::atomic<int>> helper_;  // shared with the task, which may outlive us
   std::atomic<bool> stop_{false};
   uint64_t pass_ = 0;
   bool started_ = false;
   Job jobs_[2] = {};
-  std::thread worker_;
 };
 
 // ---------------------------------------------------------------------------------------
@@ -602,8 +614,9 @@ void unpad(Team& team, const Level<T>& L, const T* padded, T* out) {
 }
 
 template <ffi::DataType DT>
-ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result<ffi::Buffer<DT>> z,
-                       int64_t dim, int64_t sweeps, int64_t coarse_sweeps, double omega) {
+ffi::Error vcycle_call(ffi::ThreadPool pool, ffi::Buffer<DT> r, ffi::RemainingArgs arrays,
+                       ffi::Result<ffi::Buffer<DT>> z, int64_t dim, int64_t sweeps,
+                       int64_t coarse_sweeps, double omega) {
   using T = ffi::NativeType<DT>;
   Hierarchy<T> h;
   if (z->element_count() != r.element_count()) {
@@ -613,7 +626,7 @@ ffi::Error vcycle_call(ffi::Buffer<DT> r, ffi::RemainingArgs arrays, ffi::Result
                                         static_cast<int64_t>(r.element_count()), 0, &h);
   if (error.failure()) return error;
   std::vector<Level<T>>& levels = h.levels;
-  Team team;
+  Team team(pool);
   for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
   levels[0].r = const_cast<T*>(r.typed_data());  // read only: level 0's r is the input
   const T scale = dim == 2 ? T(1) : T(0.5);  // 2^(2-d)
@@ -648,7 +661,7 @@ inline double dot_row(const T* __restrict__ a, const T* __restrict__ b, int64_t 
 // iteration and the dot products summed in double precision. A is the finest level's
 // operator on its solved cells and the identity elsewhere.
 template <ffi::DataType DT>
-ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
+ffi::Error mgpcg_call(ffi::ThreadPool pool, ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
                       ffi::Result<ffi::Buffer<DT>> x_out,
                       ffi::Result<ffi::Buffer<ffi::S32>> iterations_out,
                       ffi::Result<ffi::Buffer<DT>> residual_out, int64_t dim, int64_t sweeps,
@@ -676,7 +689,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
   T* r = ad + cells;
   T* x = x_out->typed_data();
   const T* rhs = b.typed_data();
-  Team team;
+  Team team(pool);
   for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
   L.r = r;
   const T scale = dim == 2 ? T(1) : T(0.5);
@@ -763,6 +776,7 @@ ffi::Error mgpcg_call(ffi::Buffer<DT> b, ffi::RemainingArgs arrays,
 #define JAXFLIP_VCYCLE_HANDLER(name, DT)                                              \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, vcycle_call<DT>,                                \
                                 ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .RemainingArgs()                                  \
                                     .Ret<ffi::Buffer<DT>>()                           \
@@ -777,6 +791,7 @@ JAXFLIP_VCYCLE_HANDLER(JaxflipVCycleF64, ffi::F64)
 #define JAXFLIP_MGPCG_HANDLER(name, DT)                                               \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, mgpcg_call<DT>,                                 \
                                 ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .RemainingArgs()                                  \
                                     .Ret<ffi::Buffer<DT>>()                           \
