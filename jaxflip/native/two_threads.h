@@ -28,15 +28,16 @@ inline void spin_pause() {
 }
 
 // Runs body(begin, end, part) over the points [0, points): all on this thread (part 0)
-// below 2 kMinPointsPerThread points, else the first half here (part 0) and the second half
-// (part 1) on a thread of XLA's intra-op pool, which is already running and spinning for
-// work while the step's other thunks wait on this one, so a hand-over costs microseconds
-// where a new std::thread cost ~50 us. XLA promises neither that the task runs in parallel
-// nor that it runs before this call returns, so the second half goes to whichever thread
-// claims it first: the pool's, or this one once its own half is done. A task that arrives
-// after this call took its half back finds it claimed and returns without touching `body`.
-// Part 1 is always the same points whichever thread runs it, so results do not depend on
-// the scheduling. Returns whether the pass was split (part 1 ran, on either thread).
+// below 2 kMinPointsPerThread points, else the first half here (part 0) and the second
+// half (part 1) on a thread of XLA's intra-op pool, whose threads are already running (in
+// the step's split passes the pool's thread took the half 91 % of the time), where a new
+// std::thread cost ~50 us a call (performance.md, section 35). XLA promises neither that
+// the task runs in parallel nor that it runs before this call returns, so the second half
+// goes to whichever thread claims it first: the pool's, or this one once its own half is
+// done. A task that arrives after this call took its half back finds it claimed and
+// returns without touching `body`. Part 1 is always the same points whichever thread runs
+// it, so results do not depend on the scheduling. Returns whether the pass was split (part
+// 1 ran, on either thread).
 template <typename Body>
 bool over_two_threads(xla::ffi::ThreadPool& pool, int64_t points, Body&& body) {
   if (points < 2 * kMinPointsPerThread) {
