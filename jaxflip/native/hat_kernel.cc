@@ -132,7 +132,6 @@ inline void block_corners(const BlockAxes<T, D>& a, int count, const Lattices<T>
   }
 }
 
-using jaxflip::kMinPointsPerThread;
 using jaxflip::over_two_threads;
 
 // What a point splats: `keep` marks the points of a block that contribute, `load` gives
@@ -238,7 +237,7 @@ void splat_rows(ffi::ThreadPool& pool, const T* x, const Source& source, int64_t
                 const T* origin, T dx, const Lattices<T>& lats, T* const* out) {
   T* second[3];
   int64_t low[3], high[3];  // the nodes the second part writes
-  const bool two_parts = points >= 2 * kMinPointsPerThread;  // as over_two_threads decides
+  const bool two_parts = jaxflip::splits(points);  // as over_two_threads decides
   auto zero_results = [&] {
     for (int l = 0; l < lats.count; ++l) {
       std::fill(out[l], out[l] + lats.lat[l].nodes * C, T(0));

@@ -21,6 +21,10 @@ namespace jaxflip {
 // let me see (performance.md, section 35).
 constexpr int64_t kMinPointsPerThread = 4096;
 
+// Whether over_two_threads splits a pass over this many points (callers that size buffers
+// for the second part ask the same question).
+inline bool splits(int64_t points) { return points >= 2 * kMinPointsPerThread; }
+
 inline void spin_pause() {
 #if defined(__x86_64__) || defined(__i386__)
   _mm_pause();
@@ -40,7 +44,7 @@ inline void spin_pause() {
 // 1 ran, on either thread).
 template <typename Body>
 bool over_two_threads(xla::ffi::ThreadPool& pool, int64_t points, Body&& body) {
-  if (points < 2 * kMinPointsPerThread) {
+  if (!splits(points)) {
     body(int64_t{0}, points, 0);
     return false;
   }

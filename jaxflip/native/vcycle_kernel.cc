@@ -44,9 +44,9 @@ constexpr int64_t kParallelRowCells = 131072;
 // XLA's intra-op threads, claim chunks of a pass from one atomic word holding (pass number,
 // chunk count, next chunk), so a helper that is slow to start, or never starts, only means
 // the caller does more chunks itself; the caller returns from a pass once every chunk of it
-// is done. XLA may run the task late, or not in parallel at all: at the end of the call the
-// team takes a task that has not started back (it then returns without touching the team),
-// or waits for a running one to leave its loop.
+// is done. XLA may run the task late, inline, or not in parallel at all: at the end of the
+// call the team takes a task that has not started back (it then returns without touching
+// the team), or waits for a running one to leave its loop.
 class Team {
  public:
   explicit Team(ffi::ThreadPool& pool) : pool_(pool) {}
@@ -55,20 +55,28 @@ class Team {
   ~Team() {
     if (!started_) return;
     stop_.store(true, std::memory_order_release);
-    int expected = kWaiting;
-    if (helper_->compare_exchange_strong(expected, kTakenBack, std::memory_order_acq_rel)) {
-      return;
+    int seen = kWaiting;
+    if (helper_->compare_exchange_strong(seen, kTakenBack, std::memory_order_acq_rel)) {
+      return;  // never started
     }
+    if (seen == kTakenBack) return;  // run inline, and gave its place up
     while (helper_->load(std::memory_order_acquire) != kLeft) std::this_thread::yield();
   }
 
   void start() {
     started_ = true;  // once per call
     helper_ = std::make_shared<std::atomic<int>>(kWaiting);
-    pool_.Schedule([helper = helper_, team = this] {
+    const std::thread::id caller = std::this_thread::get_id();
+    pool_.Schedule([helper = helper_, team = this, caller] {
+      // Schedule runs the task inline where it cannot queue it (no pool, a full queue). On
+      // the caller's thread the helper's loop would never return (no pass is published
+      // yet), so there it gives its place up. The caller's thread runs this task later
+      // only after the call has ended, when it finds the helper taken back anyway.
+      const int claim = std::this_thread::get_id() == caller ? kTakenBack : kWorking;
       int expected = kWaiting;
-      if (!helper->compare_exchange_strong(expected, kWorking, std::memory_order_acq_rel)) {
-        return;  // taken back: the call has ended, and `team` is gone
+      if (!helper->compare_exchange_strong(expected, claim, std::memory_order_acq_rel) ||
+          claim == kTakenBack) {
+        return;  // taken back: the call may have ended, and `team` may be gone
       }
       team->work();
       helper->store(kLeft, std::memory_order_release);
