@@ -1,12 +1,13 @@
 """Shared test set-up: float64 everywhere (gradient checks need it), shared compiled steps."""
 
 import os
+import threading
 
 # Two CPU devices, for the sharded-batch tests. XLA:CPU's older loop emitters: the suite is
 # bound by XLA compile time, and they compile the same programs ~20 % faster. Users get the
 # default emitters; test_compile_options compiles the step both ways and finds the same
-# results bit for bit on the default path, and to float rounding where XLA's own G2P gather
-# runs. Flags set by the caller are kept.
+# results bit for bit on the default path, and to float rounding where XLA's own gathers
+# run (its G2P gather, and gradients). Flags set by the caller are kept.
 _SUITE_FLAGS = ("--xla_force_host_platform_device_count=2", "--xla_cpu_use_fusion_emitters=false")
 _given = os.environ.get("XLA_FLAGS", "").split()
 _named = {flag.split("=")[0] for flag in _given}
@@ -32,6 +33,29 @@ def kinetic_energy(state) -> float:
     """Mean kinetic energy per unit mass of the live particles [m^2/s^2]."""
     v = np.asarray(state.v)[np.asarray(state.alive)]
     return float(0.5 * np.mean(np.sum(v**2, axis=1)))
+
+
+@pytest.fixture(scope="session")
+def run_at_once():
+    """run_at_once(function, args, calls=6): the results of `calls` calls of
+    function(*args) from each of two Python threads running at once (which keeps XLA's
+    threads busy for the kernels that hand work to them)."""
+
+    def run(function, args, calls=6):
+        results = [[], []]
+
+        def worker(out):
+            for _ in range(calls):
+                out.append(jax.block_until_ready(function(*args)))
+
+        threads = [threading.Thread(target=worker, args=(out,)) for out in results]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        return results[0] + results[1]
+
+    return run
 
 
 @pytest.fixture(scope="session")

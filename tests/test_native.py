@@ -1,7 +1,6 @@
 """The compiled transfer kernels: XLA's sums, XLA's derivatives, and a clear fallback."""
 
 import os
-import threading
 import warnings
 
 import jax
@@ -9,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxflip
 from jaxflip import advect, grid, native, transfer
 from jaxflip.config import Config
 
@@ -161,34 +161,16 @@ def test_a_p2g_splat_on_a_large_lattice_is_xlas_sum_and_leaves_the_buffers_zero(
             np.testing.assert_allclose(splats[a], reference[a], rtol=0, atol=1e-12 * scale)
 
 
-def _run_at_once(function, args, calls=6):
-    """`calls` results of function(*args) from each of two Python threads running at once."""
-    results = [[], []]
-
-    def worker(out):
-        for _ in range(calls):
-            out.append(jax.block_until_ready(function(*args)))
-
-    threads = [threading.Thread(target=worker, args=(out,)) for out in results]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    return results[0] + results[1]
-
-
-def test_steps_run_at_once_from_two_threads_give_the_result_of_one_step():
+def test_steps_run_at_once_from_two_threads_give_the_result_of_one_step(run_at_once):
     """A kernel hands the second half of its points to one of XLA's threads, and takes it
     back if no thread has started it by the time its own half is done. Two steps run at
     once keep XLA's threads busy, so both ways are taken; each result is still, bit for
     bit, the one step alone gives (the second half is the same points, whoever runs it)."""
-    import jaxflip
-
     scene = jaxflip.scenes.dam_break(dim=3, resolution=32)  # 25k particles: split in two
     assert scene.n_particles > 16_384
     step = jaxflip.make_step(scene.config)
     alone = jax.block_until_ready(step(scene.state, scene.params))
-    for state in _run_at_once(step, (scene.state, scene.params)):
+    for state in run_at_once(step, (scene.state, scene.params)):
         for ours, expected in zip(
             jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(alone)
         ):

@@ -1,6 +1,5 @@
 """The compiled V-cycle and MGPCG solve: XLA's operator and iterates, XLA's derivatives."""
 
-import threading
 import warnings
 
 import jax
@@ -137,7 +136,7 @@ def test_sparse_fluid_and_a_moved_fluid_match_xla(shape, rng):
         assert not np.any(np.asarray(p_native)[~np.asarray(system.fluid)])
 
 
-def test_solves_run_at_once_from_two_threads_give_the_result_of_one_solve(rng):
+def test_solves_run_at_once_from_two_threads_give_the_result_of_one_solve(rng, run_at_once):
     """The solve's second thread is a task on XLA's pool, taken back at the end of the call
     if it never started. Two solves run at once compete for that pool; each solution is
     still, bit for bit, the one a solve alone gives (the chunks and their order of summation
@@ -148,18 +147,7 @@ def test_solves_run_at_once_from_two_threads_give_the_result_of_one_solve(rng):
     config = jaxflip.Config(dim=2, shape=shape, dx=0.1, dt=0.01, cg_tol=1e-10)
     solve = jax.jit(lambda b: projection.solve_pressure(b, system, config))
     p_alone, info_alone = jax.block_until_ready(solve(b))
-    results = [[], []]
-
-    def worker(out):
-        for _ in range(6):
-            out.append(jax.block_until_ready(solve(b)))
-
-    threads = [threading.Thread(target=worker, args=(out,)) for out in results]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    for p, info in results[0] + results[1]:
+    for p, info in run_at_once(solve, (b,)):
         np.testing.assert_array_equal(p, p_alone)
         assert int(info.iterations) == int(info_alone.iterations)
 

@@ -21,11 +21,12 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
-#include <memory>
+#include <optional>
 #include <thread>
 #include <type_traits>
 #include <vector>
 
+#include "two_threads.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -44,51 +45,27 @@ constexpr int64_t kParallelRowCells = 131072;
 // XLA's intra-op threads, claim chunks of a pass from one atomic word holding (pass number,
 // chunk count, next chunk), so a helper that is slow to start, or never starts, only means
 // the caller does more chunks itself; the caller returns from a pass once every chunk of it
-// is done. XLA may run the task late, inline, or not in parallel at all: at the end of the
-// call the team takes a task that has not started back (it then returns without touching
-// the team), or waits for a running one to leave its loop.
+// is done. The helper is a PoolTask (two_threads.h): at the end of the call the team takes
+// it back if it has not started, or waits for it to leave its loop.
 class Team {
  public:
   explicit Team(ffi::ThreadPool& pool) : pool_(pool) {}
   Team(const Team&) = delete;
   Team& operator=(const Team&) = delete;
   ~Team() {
-    if (!started_) return;
+    if (!helper_) return;
     stop_.store(true, std::memory_order_release);
-    int seen = kWaiting;
-    if (helper_->compare_exchange_strong(seen, kTakenBack, std::memory_order_acq_rel)) {
-      return;  // never started
-    }
-    if (seen == kTakenBack) return;  // run inline, and gave its place up
-    while (helper_->load(std::memory_order_acquire) != kLeft) std::this_thread::yield();
+    if (!helper_->take_back()) helper_->wait();  // a running helper leaves its loop
   }
 
-  void start() {
-    started_ = true;  // once per call
-    helper_ = std::make_shared<std::atomic<int>>(kWaiting);
-    const std::thread::id caller = std::this_thread::get_id();
-    pool_.Schedule([helper = helper_, team = this, caller] {
-      // Schedule runs the task inline where it cannot queue it (no pool, a full queue). On
-      // the caller's thread the helper's loop would never return (no pass is published
-      // yet), so there it gives its place up. The caller's thread runs this task later
-      // only after the call has ended, when it finds the helper taken back anyway.
-      const int claim = std::this_thread::get_id() == caller ? kTakenBack : kWorking;
-      int expected = kWaiting;
-      if (!helper->compare_exchange_strong(expected, claim, std::memory_order_acq_rel) ||
-          claim == kTakenBack) {
-        return;  // taken back: the call may have ended, and `team` may be gone
-      }
-      team->work();
-      helper->store(kLeft, std::memory_order_release);
-    });
-  }
+  void start() { helper_.emplace(pool_, &loop_); }  // once per call
 
   // Calls f(chunk) for chunk in [0, chunks), on both threads once the helper runs.
   // The helper is scheduled with the first pass of two or more chunks: a call whose passes
   // are all small never asks XLA for a thread.
   template <typename F>
   void run(int64_t chunks, const F& f) {
-    if (chunks >= 2 && !started_) start();
+    if (chunks >= 2 && !helper_) start();
     if (chunks < 2) {
       for (int64_t c = 0; c < chunks; ++c) f(c);
       return;
@@ -149,12 +126,15 @@ class Team {
   static constexpr uint64_t kPassMask = (uint64_t{1} << 16) - 1;
   std::atomic<uint64_t> claim_{0};
   std::atomic<int64_t> done_{0};
-  enum : int { kWaiting = 0, kWorking = 1, kLeft = 2, kTakenBack = 3 };
+  struct Loop {
+    Team* team;
+    void operator()() const { team->work(); }
+  };
   ffi::ThreadPool& pool_;
-  std::shared_ptr<std::atomic<int>> helper_;  // shared with the task, which may outlive us
+  Loop loop_{this};
+  std::optional<jaxflip::PoolTask> helper_;
   std::atomic<bool> stop_{false};
   uint64_t pass_ = 0;
-  bool started_ = false;
   Job jobs_[2] = {};
 };
 
