@@ -171,15 +171,17 @@ def _safe_sqrt(q):
 def value_noise(q: jnp.ndarray) -> jnp.ndarray:
     """Smooth value noise in [-1, 1] at points q [N, m] (lattice units): a pseudo-random value
     per integer lattice node, blended with smoothstep weights (C^1, differentiable in q)."""
-    base = jnp.floor(q)
-    f = q - base
-    w = f * f * (3.0 - 2.0 * f)
+    # Column by column ([N] arrays): on the [N, m] array XLA:CPU ran the 2^m corners' sines
+    # at ~3x the time (3.5 against 1.1 ms at 25k points in 3D), with the same values.
+    m = q.shape[1]
+    base = [jnp.floor(q[:, k]) for k in range(m)]
+    f = [q[:, k] - base[k] for k in range(m)]
+    w = [fk * fk * (3.0 - 2.0 * fk) for fk in f]
     total = 0.0
-    for corner in itertools.product((0.0, 1.0), repeat=q.shape[1]):
-        node = base + jnp.asarray(corner, q.dtype)
-        seed = sum(node[:, k] * _HASH[k] for k in range(q.shape[1]))
+    for corner in itertools.product((0.0, 1.0), repeat=m):
+        seed = sum((base[k] + corner[k]) * _HASH[k] for k in range(m))
         value = 2.0 * jnp.mod(jnp.sin(seed) * 43758.5453, 1.0) - 1.0
-        weight = math.prod(w[:, k] if c else 1.0 - w[:, k] for k, c in enumerate(corner))
+        weight = math.prod(w[k] if c else 1.0 - w[k] for k, c in enumerate(corner))
         total = total + weight * jax.lax.stop_gradient(value)
     return total
 
@@ -215,7 +217,10 @@ def _liveliness_kick(params: Params, x, surface, t, dt) -> jnp.ndarray:
 
 def _kicked(params: Params, v, x, surface, t, dt) -> jnp.ndarray:
     """[N, d] v with the liveliness kick added to its vertical component."""
-    return v.at[:, UP].add(_liveliness_kick(params, x, surface, t, dt))
+    kick = _liveliness_kick(params, x, surface, t, dt)
+    # Columns joined, not `v.at[:, UP].add`: reverse mode transposes that scatter into a
+    # dynamic-update-slice over all of v, ~0.2 us a particle in a rollout's gradient.
+    return jnp.concatenate([v[:, :UP], v[:, UP : UP + 1] + kick[:, None], v[:, UP + 1 :]], axis=1)
 
 
 def _kicked_at_surface(config: Config, params: Params, v, x, alive, fluid, solid, t, dt):
@@ -242,7 +247,24 @@ def _when_lively(kicked, params: Params, v, *args) -> jnp.ndarray:
 def _when_lively_jvp(kicked, primals, tangents):
     # Differentiated, the kick is always evaluated: d kick / d amplitude = s(x, t) dt is
     # not zero at amplitude 0, so an optimisation may switch the force on from "off".
-    return jax.jvp(kicked, primals, tangents)
+    # There, the kick's other derivatives (by x, frequency, phase, noise, gravity) enter
+    # multiplied by the amplitude, so they are exactly 0 and only the tangents of the
+    # amplitude and of v are carried: the pattern's own derivative was ~13 % of a 3D
+    # rollout's gradient with the force off.
+    params, v, *args = primals
+    d_params, dv, *_ = tangents
+
+    def every_input():
+        return jax.jvp(kicked, primals, tangents)
+
+    def amplitude_and_v():
+        # The kick is linear in the amplitude: the kick at amplitude 1 to a v of 0 is its
+        # derivative (zero but for the surface particles' vertical component).
+        unit = jnp.ones_like(params.liveliness_amplitude)
+        unit_kick = kicked(params.replace(liveliness_amplitude=unit), jnp.zeros_like(v), *args)
+        return v, dv + d_params.liveliness_amplitude * unit_kick
+
+    return lax.cond(params.liveliness_amplitude != 0, every_input, amplitude_and_v)
 
 
 def apply_liveliness(

@@ -146,6 +146,44 @@ def test_liveliness_gradient_is_exact_at_the_default_amplitude_zero(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("amplitude", [0.0, 1.5])
+def test_the_gated_kick_has_the_derivatives_of_the_kick(dim, amplitude):
+    """Reverse and forward mode through the amplitude gate give the ungated kick's
+    derivatives by every Params leaf, v and x: at amplitude 0 the gate carries the tangents
+    of the amplitude and v only, the others entering the kick times the amplitude."""
+    rng = np.random.default_rng(10 + dim)
+    x = jnp.asarray(rng.uniform(0.1, 0.9, (40, dim)))
+    v = jnp.asarray(rng.normal(size=(40, dim)))
+    top = jnp.asarray(rng.uniform(size=40) < 0.5)
+    w = jnp.asarray(rng.normal(size=(40, dim)))
+    params = make_params(dim, liveliness_amplitude=amplitude, liveliness_phase=0.3)
+    t, dt = 0.3, 0.01
+
+    def gated(params, v, x):
+        return forces.apply_liveliness(v, x, top, t, params, dt)
+
+    def ungated(params, v, x):
+        return forces._kicked(params, v, x, top, jnp.asarray(t), jnp.asarray(dt))
+
+    def loss(kick):
+        return lambda *args: jnp.sum(w * kick(*args))
+
+    expected = jax.grad(loss(ungated), argnums=(0, 1, 2))(params, v, x)
+    got = jax.jit(jax.grad(loss(gated), argnums=(0, 1, 2)))(params, v, x)
+    for e, g in zip(jax.tree_util.tree_leaves(expected), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-15)
+    assert float(got[0].liveliness_amplitude) != 0.0
+    if amplitude:
+        assert float(jnp.max(jnp.abs(got[0].liveliness_frequency))) > 0.0
+    tangents = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.normal(size=np.shape(a))), (params, v, x)
+    )
+    _, d_expected = jax.jvp(ungated, (params, v, x), tangents)
+    _, d_got = jax.jit(lambda p, t: jax.jvp(gated, p, t))((params, v, x), tangents)
+    np.testing.assert_allclose(d_got, d_expected, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_the_step_s_liveliness_finds_the_surface_only_when_on_and_keeps_its_gradient(dim):
     """`apply_surface_liveliness` (the step's: surface particles found inside the amplitude
     gate) gives `apply_liveliness` on `surface_particles`, on and off, and the same
