@@ -4,11 +4,11 @@ derivatives.
 
 Four sources (and a shared header, `two_threads.h`), built into one library:
 
-- `hat_kernel.cc`, the hat-kernel transfers. XLA:CPU turns `grid.scatter` and `grid.gather`
-  into 2^d scatter-add or gather loops that each re-read the stencil's index and weight
-  arrays; at 3D 64^3 the dam break's P2G took ~26 ms of a ~95 ms step that way. The kernel
-  computes the same sums in one pass over the points, on two threads for large inputs
-  (experiments/results/performance.md, section 9).
+- `hat_kernel.cc`, the hat-kernel transfers and the gradient of the interpolant. XLA:CPU
+  turns `grid.scatter` and `grid.gather` into 2^d scatter-add or gather loops that each
+  re-read the stencil's index and weight arrays; at 3D 64^3 the dam break's P2G took ~26 ms
+  of a ~95 ms step that way. The kernel computes the same sums in one pass over the points,
+  on two threads for large inputs (experiments/results/performance.md, section 9).
 - `vcycle_kernel.cc`, the multigrid V-cycle of `jaxflip.multigrid` and the whole MGPCG
   iteration of `projection.conjugate_gradient` around it. XLA runs the cycle as dozens of
   small loops per level, each a pass over memory; after the transfers it was more than half
@@ -43,9 +43,12 @@ How they are used:
   and alive, no stacked copy), with the same sums bit for bit. With
   `Config.transfer_kernels == "native"`, float32 or float64 and 1-4 channels they call the
   kernel on the CPU (`lax.platform_dependent`: any other platform lowers the XLA
-  expression); otherwise the XLA expression. Derivatives never go through
-  the kernel: a `custom_jvp` takes the tangent of the XLA expression, so forward mode,
-  reverse mode and the finite-difference tests see exactly the XLA derivative.
+  expression); otherwise the XLA expression. Their derivatives are the XLA expression's
+  to float rounding, computed by kernels too (`linear`): a transfer's tangent is linear in
+  the transferred values, which reverse mode transposes from a gather into the splat kernel
+  and back, and in the points' dx, through the gradient of the interpolant (its own
+  kernel, also what reverse mode uses for a splat). XLA's transposes of its stencil
+  expression had taken ~70 % of a 3D rollout's gradient (performance.md, section 37).
 - `mgpcg(b, levels, ...)` is the `solve` of the pressure's `lax.custom_linear_solve` with
   `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
   levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and
@@ -87,6 +90,7 @@ import numpy as np
 
 from jaxflip import grid, rows
 from jaxflip.config import Config
+from jaxflip.native import linear
 
 # Compiled together into one library: the particle transfers, the multigrid V-cycle, the
 # particles' move with the wall collisions and the velocity extrapolation; HEADERS are
@@ -122,6 +126,7 @@ TARGETS = {
     np.dtype(np.float32): {
         "splat": "JaxflipHatSplatF32",
         "gather": "JaxflipHatGatherF32",
+        "gather_gradient": "JaxflipHatGatherGradientF32",
         "splat_velocity": "JaxflipHatSplatVelocityF32",
         "vcycle": "JaxflipVCycleF32",
         "mgpcg": "JaxflipMGPCGF32",
@@ -133,6 +138,7 @@ TARGETS = {
     np.dtype(np.float64): {
         "splat": "JaxflipHatSplatF64",
         "gather": "JaxflipHatGatherF64",
+        "gather_gradient": "JaxflipHatGatherGradientF64",
         "splat_velocity": "JaxflipHatSplatVelocityF64",
         "vcycle": "JaxflipVCycleF64",
         "mgpcg": "JaxflipMGPCGF64",
@@ -376,6 +382,18 @@ def contributes(x, v, alive) -> jnp.ndarray:
     return alive & finite
 
 
+def _contributions(x, v, alive, config: Config):
+    """What P2G splats: keep [N, 1] (`contributes`), the points [N, d], kept or moved to the
+    origin, and the values [N, d, 2], (v_a, 1) kept or (0, 0)."""
+    keep = contributes(x, v, alive)[:, None]
+    # Wheres, not mass * v: a particle that is not kept adds exact zeros, at a finite place
+    # (a NaN position gives NaN weights, and 0 * NaN is NaN).
+    momentum = jnp.where(keep, v, 0.0)
+    weight = jnp.broadcast_to(keep.astype(x.dtype), v.shape)
+    x = jnp.where(keep, x, jnp.asarray(config.origin, x.dtype))
+    return keep, x, jnp.stack([momentum, weight], 2)
+
+
 def _reference_many(kind, x, data, config, lattices):
     """The XLA expression of `_native`, lattice by lattice."""
     if kind == "splat":
@@ -384,14 +402,8 @@ def _reference_many(kind, x, data, config, lattices):
             for l, lattice in enumerate(lattices)
         )
     if kind == "splat_velocity":
-        v, alive = data
-        keep = contributes(x, v, alive)[:, None]
-        # Wheres, not mass * v: a particle that is not kept adds exact zeros, at a finite
-        # place (a NaN position gives NaN weights, and 0 * NaN is NaN).
-        momentum = jnp.where(keep, v, 0.0)
-        weight = jnp.broadcast_to(keep.astype(x.dtype), v.shape)
-        x = jnp.where(keep, x, jnp.asarray(config.origin, x.dtype))
-        return _reference_many("splat", x, jnp.stack([momentum, weight], 2), config, lattices)
+        keep, x, values = _contributions(x, *data, config)
+        return _reference_many("splat", x, values, config, lattices)
     return jnp.stack(
         [
             reference("gather", x, f, config, *lattice)
@@ -458,13 +470,35 @@ def _native(kind, x, data, config, lattices):
 
 @_native.defjvp
 def _native_jvp(kind, config, lattices, primals, tangents):
-    # The value from the kernel, the tangent from the XLA expression (whose own value is
-    # then unused and removed by XLA's dead-code elimination under jit).
+    # The value from the kernel. The tangent is linear in the transferred values (the fields
+    # of a gather, the values of a splat) and in the points' dx; reverse mode transposes the
+    # first into the other kernel (`linear`), and the second into the gradient kernel. XLA's
+    # transposes of its own stencil expression had taken ~70 % of the thunk time of a 3D
+    # rollout's gradient (experiments/results/performance.md, section 37).
     value = _native(kind, *primals, config, lattices)
-    _, tangent = jax.jvp(
-        lambda x, d: _reference_many(kind, x, d, config, lattices), primals, tangents
+    x, data = primals
+    dx, d_data = tangents
+    kernels = TARGETS[np.dtype(x.dtype)]
+    targets = (kernels["gather"], kernels["splat"], kernels["gather_gradient"])
+    if kind == "gather":
+        tangent = linear.gather(x, d_data, config, lattices, targets)
+        slope = linear.gather_gradient(x, data, config, lattices, targets)
+        return value, tangent + linear.along_x(slope, dx)
+    if kind == "splat":
+        by_values = linear.splat(x, d_data, config, lattices, targets)
+        by_x = linear.splat_by_x(x, data, dx, config, lattices, targets)
+        return value, tuple(a + b for a, b in zip(by_values, by_x, strict=True))
+    # "splat_velocity": the splat of (v_a, 1) of the particles that contribute, moved to the
+    # origin otherwise (`_contributions`); v's tangent enters the momentum channel only.
+    keep, x, values = _contributions(x, *data, config)
+    momentum = linear.splat(
+        x, jnp.where(keep, d_data[0], 0.0)[:, :, None], config, lattices, targets
     )
-    return value, tangent
+    by_x = linear.splat_by_x(x, values, jnp.where(keep, dx, 0.0), config, lattices, targets)
+    return value, tuple(
+        jnp.concatenate([m, jnp.zeros_like(m)], axis=1) + b
+        for m, b in zip(momentum, by_x, strict=True)
+    )
 
 
 def _solver_kernel_takes(r) -> bool:

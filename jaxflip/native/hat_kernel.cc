@@ -12,8 +12,9 @@
 // and corner c (bit k set: the upper node along k) has weight prod_k (c_k ? f_k : 1 - f_k).
 // Each node or point sums its terms in the order the one-lattice call does, so the MAC call
 // equals d one-lattice calls bit for bit. P2G's call takes its operator's own arrays: the
-// splat of the live particles' velocities (`LiveVelocity`). Only values are computed here;
-// jaxflip/native gives the call the derivative of the pure-JAX reference.
+// splat of the live particles' velocities (`LiveVelocity`). The gather's derivative with
+// respect to the points is the gradient call's (`gather_gradient_rows`); jaxflip/native
+// gives every other derivative from the pure-JAX reference.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -319,6 +320,72 @@ void gather_rows(ffi::ThreadPool& pool, const T* x, const T* const* fields, int6
   });
 }
 
+// The gradient of the interpolant with respect to the point, for the x-derivative of a
+// gather (jaxflip/native's `_native_jvp`): out [N, D, C, count] holds, at [p][k][j][l],
+// d/dx_k of sum_c w_c(x_p) fields[l][node_c][j] = sum_c s_ck prod_{i != k} factor_ci
+// fields[l][node_c][j] / dx, with s_ck = +1 for the upper node along k and -1 for the lower.
+// As in grid.weight_gradients, it is 0 along an axis where the point's lattice coordinate
+// is not strictly inside (0, n - 1): there the clipped coordinate does not move with x.
+template <typename T, int D, int C>
+void gather_gradient_rows(ffi::ThreadPool& pool, const T* x, const T* const* fields,
+                          int64_t points, const T* origin, T dx, const Lattices<T>& lats,
+                          T* out) {
+  over_two_threads(pool, points, [&](int64_t begin, int64_t end, int) {
+    BlockAxes<T, D> axes;
+    bool inside[D][2][kBlock];
+    const int L = lats.count;
+    for (int64_t first = begin; first < end; first += kBlock) {
+      const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
+      block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
+      for (int k = 0; k < D; ++k) {
+        for (int v = 0; v < lats.placements; ++v) {
+          const T offset = lats.offset[k][v];
+          const T top = static_cast<T>(lats.n[k][v] - 1);
+          for (int p = 0; p < count; ++p) {
+            const T coord = (x[(first + p) * D + k] - origin[k]) / dx - offset;
+            inside[k][v][p] = coord > T(0) && coord < top;
+          }
+        }
+      }
+      for (int l = 0; l < L; ++l) {
+        const int* placement = lats.placement[l];
+        const T* __restrict field = fields[l];
+        for (int p = 0; p < count; ++p) {
+          int64_t base = 0;
+          T f[D];
+          for (int k = 0; k < D; ++k) {
+            base += axes.lower[k][placement[k]][p] * lats.lat[l].stride[k];
+            f[k] = axes.fraction[k][placement[k]][p];
+          }
+          T sum[D][C];
+          for (int k = 0; k < D; ++k) {
+            for (int j = 0; j < C; ++j) sum[k][j] = T(0);
+          }
+          for (int c = 0; c < (1 << D); ++c) {
+            const T* node = field + (base + lats.shift[l][c]) * C;
+            T factor[D];
+            for (int k = 0; k < D; ++k) {
+              factor[k] = ((c >> (D - 1 - k)) & 1) ? f[k] : T(1) - f[k];
+            }
+            for (int k = 0; k < D; ++k) {
+              T g = ((c >> (D - 1 - k)) & 1) ? T(1) : T(-1);
+              for (int i = 0; i < D; ++i) {
+                if (i != k) g *= factor[i];
+              }
+              for (int j = 0; j < C; ++j) sum[k][j] += g * node[j];
+            }
+          }
+          T* __restrict o = out + (first + p) * D * C * L;
+          for (int k = 0; k < D; ++k) {
+            const bool moves = inside[k][placement[k]][p];
+            for (int j = 0; j < C; ++j) o[(k * C + j) * L + l] = moves ? sum[k][j] / dx : T(0);
+          }
+        }
+      }
+    }
+  });
+}
+
 // Dispatch on the dimension and the channel count, which the loops take as template
 // arguments: f(d, c) gets them as std::integral_constant tags.
 template <int C>
@@ -442,6 +509,24 @@ ffi::Error read_results(ffi::RemainingRets& outs, const Lattices<ffi::NativeType
   return ffi::Error::Success();
 }
 
+// A gather's `count` fields, one per lattice, each [nodes_l, C] with one C.
+template <ffi::DataType DT>
+ffi::Error read_fields(ffi::RemainingArgs& fields, const Lattices<ffi::NativeType<DT>>& lats,
+                       const ffi::NativeType<DT>** data, int64_t* channels) {
+  for (int l = 0; l < lats.count; ++l) {
+    auto field = fields.get<ffi::Buffer<DT>>(l);
+    if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
+    const auto f_dims = field->dimensions();
+    if (f_dims.size() != 2 || f_dims[0] != lats.lat[l].nodes ||
+        (l > 0 && f_dims[1] != *channels)) {
+      return ffi::Error::InvalidArgument("hat kernel: fields must be [nodes, C], one C");
+    }
+    *channels = f_dims[1];
+    data[l] = field->typed_data();
+  }
+  return ffi::Error::Success();
+}
+
 // Splat of values [N, C] onto one lattice ([nodes, C]), or, with `count` lattices
 // (`RemainingRets`, one per lattice), of values [N, count, C] onto lattice l's [nodes_l, C].
 template <ffi::DataType DT>
@@ -493,17 +578,7 @@ ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingAr
   const int64_t points = g.points;
   const T* data[3];
   int64_t channels = 0;
-  for (int l = 0; l < count; ++l) {
-    auto field = fields.get<ffi::Buffer<DT>>(l);
-    if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
-    const auto f_dims = field->dimensions();
-    if (f_dims.size() != 2 || f_dims[0] != lats.lat[l].nodes ||
-        (l > 0 && f_dims[1] != channels)) {
-      return ffi::Error::InvalidArgument("hat kernel: fields must be [nodes, C], one C");
-    }
-    channels = f_dims[1];
-    data[l] = field->typed_data();
-  }
+  if (auto error = read_fields<DT>(fields, lats, data, &channels); error.failure()) return error;
   const auto o_dims = out->dimensions();
   const bool shape_ok = ((o_dims.size() == 2 && count == 1) ||
                          (o_dims.size() == 3 && o_dims[2] == count)) &&
@@ -514,6 +589,37 @@ ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingAr
   return with_sizes(g.dim, channels, [&](auto d, auto c) {
     gather_rows<T, decltype(d)::value, decltype(c)::value>(
         pool, x.typed_data(), data, points, g.origin, static_cast<T>(dx), lats, out->typed_data());
+  });
+}
+
+// The gradient of the interpolant of `count` fields (as `gather_call`'s) at the points:
+// [N, d, C, count] (`gather_gradient_rows`).
+template <ffi::DataType DT>
+ffi::Error gather_gradient_call(ffi::ThreadPool pool, ffi::Buffer<DT> x,
+                                ffi::RemainingArgs fields, ffi::Result<ffi::Buffer<DT>> out,
+                                ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
+                                ffi::Span<const double> offset, double dx) {
+  using T = ffi::NativeType<DT>;
+  const int count = static_cast<int>(fields.size());
+  Geometry<T> g;
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
+      error.failure()) {
+    return error;
+  }
+  const T* data[3];
+  int64_t channels = 0;
+  if (auto error = read_fields<DT>(fields, g.lats, data, &channels); error.failure()) {
+    return error;
+  }
+  const auto o_dims = out->dimensions();
+  if (o_dims.size() != 4 || o_dims[0] != g.points || o_dims[1] != g.dim ||
+      o_dims[2] != channels || o_dims[3] != count) {
+    return ffi::Error::InvalidArgument("hat kernel: gradient must be [N, d, C, lattices]");
+  }
+  return with_sizes(g.dim, channels, [&](auto d, auto c) {
+    gather_gradient_rows<T, decltype(d)::value, decltype(c)::value>(
+        pool, x.typed_data(), data, g.points, g.origin, static_cast<T>(dx), g.lats,
+        out->typed_data());
   });
 }
 
@@ -579,6 +685,16 @@ JAXFLIP_HAT_SPLAT(JaxflipHatSplatF32, ffi::F32)
 JAXFLIP_HAT_SPLAT(JaxflipHatSplatF64, ffi::F64)
 JAXFLIP_HAT_GATHER(JaxflipHatGatherF32, ffi::F32)
 JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
+
+#define JAXFLIP_HAT_GATHER_GRADIENT(name, DT)                                         \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_gradient_call<DT>,                       \
+                                ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
+JAXFLIP_HAT_GATHER_GRADIENT(JaxflipHatGatherGradientF32, ffi::F32)
+JAXFLIP_HAT_GATHER_GRADIENT(JaxflipHatGatherGradientF64, ffi::F64)
 
 #define JAXFLIP_HAT_SPLAT_VELOCITY(name, DT)                                          \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_velocity_call<DT>,                        \
