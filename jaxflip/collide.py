@@ -48,18 +48,20 @@ def collision_response(
       friction: [] in [0, 1], fraction of tangential speed removed ("reflect", "slip").
       mode: "reflect", "thesis" or "slip" (see module docstring).
     """
-    v_normal = rows.row_dot(v, normal)[:, None]
+    # Normal components [N] scale the normals row by row (`rows.row_scale`), which reverse
+    # mode transposes without a reduction over the short axis.
+    v_normal = rows.row_dot(v, normal)
     if mode == "thesis":
         reversed_v = -damping * v
-        still_inward = jnp.minimum(rows.row_dot(reversed_v, normal)[:, None], 0.0)
-        v_new = reversed_v - still_inward * normal
+        still_inward = jnp.minimum(rows.row_dot(reversed_v, normal), 0.0)
+        v_new = reversed_v - rows.row_scale(still_inward, normal)
     elif mode == "slip":
-        tangential = v - v_normal * normal
-        v_new = (1.0 - friction) * tangential + jnp.maximum(v_normal, 0.0) * normal
+        tangential = v - rows.row_scale(v_normal, normal)
+        v_new = (1.0 - friction) * tangential + rows.row_scale(jnp.maximum(v_normal, 0.0), normal)
     else:
-        tangential = v - v_normal * normal
+        tangential = v - rows.row_scale(v_normal, normal)
         new_normal = jnp.where(v_normal < 0, -damping * v_normal, v_normal)
-        v_new = (1.0 - friction) * tangential + new_normal * normal
+        v_new = (1.0 - friction) * tangential + rows.row_scale(new_normal, normal)
     return jnp.where(hit[:, None], v_new, v)
 
 

@@ -101,10 +101,16 @@ def accelerations(colour: jnp.ndarray, params: Params, kernels: str = "xla") -> 
     """
 
     def expression(colour, group_colour, group_accel, gravity, sharpness):
-        total = gravity[None, :]
-        for g, weight in enumerate(_group_weight_columns(colour, group_colour, sharpness)):
-            total = total + weight[:, None] * group_accel[g][None, :]
-        return total
+        # Column by column: reverse mode transposes weight[:, None] * a_g into a sum over
+        # the short minor axis, a library call that does not fuse (`rows`).
+        weights = _group_weight_columns(colour, group_colour, sharpness)
+        columns = []
+        for k in range(gravity.shape[0]):
+            total = gravity[k]
+            for g, weight in enumerate(weights):
+                total = total + weight * group_accel[g, k]
+            columns.append(total)
+        return jnp.stack(columns, axis=1)
 
     operands = (
         colour,

@@ -33,3 +33,12 @@ def row_all(a: jnp.ndarray) -> jnp.ndarray:
 def row_any(a: jnp.ndarray) -> jnp.ndarray:
     """[..., k] bool -> [...] bool, True where some entry of the row is."""
     return functools.reduce(jnp.logical_or, [a[..., k] for k in range(a.shape[-1])])
+
+
+def row_scale(s: jnp.ndarray, a: jnp.ndarray) -> jnp.ndarray:
+    """[...], [..., k] -> [..., k]: each row of a times its s, a column at a time.
+
+    `s[..., None] * a` gives the same products, but reverse mode transposes that broadcast
+    into a sum over the short minor axis, the library call above; column by column the
+    transpose is k products and their sum."""
+    return jnp.stack([s * a[..., k] for k in range(a.shape[-1])], axis=-1)
