@@ -397,20 +397,11 @@ def _contributions(x, v, alive, config: Config):
 def _reference_many(kind, x, data, config, lattices):
     """The XLA expression of `_native`, lattice by lattice."""
     if kind == "splat":
-        return tuple(
-            reference("splat", x, data[:, l], config, *lattice)
-            for l, lattice in enumerate(lattices)
-        )
+        return linear.reference_splat(x, data, config, lattices)
     if kind == "splat_velocity":
-        keep, x, values = _contributions(x, *data, config)
-        return _reference_many("splat", x, values, config, lattices)
-    return jnp.stack(
-        [
-            reference("gather", x, f, config, *lattice)
-            for f, lattice in zip(data, lattices, strict=True)
-        ],
-        axis=-1,
-    )
+        _, x, values = _contributions(x, *data, config)
+        return linear.reference_splat(x, values, config, lattices)
+    return linear.reference_gather(x, data, config, lattices)
 
 
 def _dispatch(kind, x, data, config, lattices):
@@ -440,12 +431,7 @@ def _native(kind, x, data, config, lattices):
     """The kernel over L lattices ((shape, offset) pairs): a splat of values [N, L, C] to L
     arrays [M_l, C], or a gather of L fields [M_l, C] to [N, C, L]; "splat_velocity" as
     `splat_face_velocity`."""
-    attributes = dict(
-        shape=np.asarray([n for shape, _ in lattices for n in shape], np.int64),
-        origin=np.asarray(config.origin, np.float64),
-        offset=np.asarray([o for _, offset in lattices for o in offset], np.float64),
-        dx=float(config.dx),
-    )
+    attributes = linear.attributes(config, lattices)
     target = TARGETS[np.dtype(x.dtype)][kind]
 
     def kernel(x, data):

@@ -509,15 +509,23 @@ ffi::Error read_results(ffi::RemainingRets& outs, const Lattices<ffi::NativeType
   return ffi::Error::Success();
 }
 
-// A gather's `count` fields, one per lattice, each [nodes_l, C] with one C.
+// What a gather reads: the geometry (`read_geometry`) and its fields, one per lattice, each
+// [nodes_l, C] with one C.
 template <ffi::DataType DT>
-ffi::Error read_fields(ffi::RemainingArgs& fields, const Lattices<ffi::NativeType<DT>>& lats,
+ffi::Error read_gather(const ffi::Buffer<DT>& x, ffi::RemainingArgs& fields,
+                       ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
+                       ffi::Span<const double> offset, Geometry<ffi::NativeType<DT>>* g,
                        const ffi::NativeType<DT>** data, int64_t* channels) {
-  for (int l = 0; l < lats.count; ++l) {
+  const int count = static_cast<int>(fields.size());
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, g);
+      error.failure()) {
+    return error;
+  }
+  for (int l = 0; l < count; ++l) {
     auto field = fields.get<ffi::Buffer<DT>>(l);
     if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
     const auto f_dims = field->dimensions();
-    if (f_dims.size() != 2 || f_dims[0] != lats.lat[l].nodes ||
+    if (f_dims.size() != 2 || f_dims[0] != g->lats.lat[l].nodes ||
         (l > 0 && f_dims[1] != *channels)) {
       return ffi::Error::InvalidArgument("hat kernel: fields must be [nodes, C], one C");
     }
@@ -570,15 +578,14 @@ ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingAr
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(fields.size());
   Geometry<T> g;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
+  const T* data[3];
+  int64_t channels = 0;
+  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &g, data, &channels);
       error.failure()) {
     return error;
   }
   const Lattices<T>& lats = g.lats;
   const int64_t points = g.points;
-  const T* data[3];
-  int64_t channels = 0;
-  if (auto error = read_fields<DT>(fields, lats, data, &channels); error.failure()) return error;
   const auto o_dims = out->dimensions();
   const bool shape_ok = ((o_dims.size() == 2 && count == 1) ||
                          (o_dims.size() == 3 && o_dims[2] == count)) &&
@@ -602,13 +609,10 @@ ffi::Error gather_gradient_call(ffi::ThreadPool pool, ffi::Buffer<DT> x,
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(fields.size());
   Geometry<T> g;
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &g);
-      error.failure()) {
-    return error;
-  }
   const T* data[3];
   int64_t channels = 0;
-  if (auto error = read_fields<DT>(fields, g.lats, data, &channels); error.failure()) {
+  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &g, data, &channels);
+      error.failure()) {
     return error;
   }
   const auto o_dims = out->dimensions();
@@ -673,8 +677,9 @@ ffi::Error splat_velocity_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
                                     .RemainingRets() JAXFLIP_HAT_ATTRS);
-#define JAXFLIP_HAT_GATHER(name, DT)                                                  \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_call<DT>,                                \
+// The gather and the gradient of the interpolant take the same operands: x and the fields.
+#define JAXFLIP_HAT_GATHER(name, call, DT)                                            \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, call<DT>,                                       \
                                 ffi::Ffi::Bind()                                      \
                                     .Ctx<ffi::ThreadPool>()                           \
                                     .Arg<ffi::Buffer<DT>>()                           \
@@ -683,18 +688,10 @@ ffi::Error splat_velocity_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
 
 JAXFLIP_HAT_SPLAT(JaxflipHatSplatF32, ffi::F32)
 JAXFLIP_HAT_SPLAT(JaxflipHatSplatF64, ffi::F64)
-JAXFLIP_HAT_GATHER(JaxflipHatGatherF32, ffi::F32)
-JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, ffi::F64)
-
-#define JAXFLIP_HAT_GATHER_GRADIENT(name, DT)                                         \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, gather_gradient_call<DT>,                       \
-                                ffi::Ffi::Bind()                                      \
-                                    .Ctx<ffi::ThreadPool>()                           \
-                                    .Arg<ffi::Buffer<DT>>()                           \
-                                    .RemainingArgs()                                  \
-                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS);
-JAXFLIP_HAT_GATHER_GRADIENT(JaxflipHatGatherGradientF32, ffi::F32)
-JAXFLIP_HAT_GATHER_GRADIENT(JaxflipHatGatherGradientF64, ffi::F64)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherF32, gather_call, ffi::F32)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherF64, gather_call, ffi::F64)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherGradientF32, gather_gradient_call, ffi::F32)
+JAXFLIP_HAT_GATHER(JaxflipHatGatherGradientF64, gather_gradient_call, ffi::F64)
 
 #define JAXFLIP_HAT_SPLAT_VELOCITY(name, DT)                                          \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, splat_velocity_call<DT>,                        \

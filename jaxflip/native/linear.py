@@ -38,7 +38,8 @@ from jaxflip import grid
 from jaxflip.config import Config
 
 
-def _attributes(config: Config, lattices) -> dict:
+def attributes(config: Config, lattices) -> dict:
+    """The hat kernels' attributes for the lattices ((shape, offset) pairs)."""
     return dict(
         shape=np.asarray([n for shape, _ in lattices for n in shape], np.int64),
         origin=np.asarray(config.origin, np.float64),
@@ -87,7 +88,7 @@ def _gather_shape(x, *fields, config, lattices, targets):
 def _gather_kernel(x, *fields, config, lattices, targets):
     result = jax.ShapeDtypeStruct((x.shape[0], fields[0].shape[1], len(lattices)), x.dtype)
     call = jax.ffi.ffi_call(targets[0], result)
-    return call(x, *fields, **_attributes(config, lattices))
+    return call(x, *fields, **attributes(config, lattices))
 
 
 def _gather_xla(x, *fields, config, lattices, targets):
@@ -153,7 +154,7 @@ def _splat_kernel(x, values, *, config, lattices, targets):
         jax.ShapeDtypeStruct((math.prod(shape), values.shape[2]), x.dtype) for shape, _ in lattices
     )
     call = jax.ffi.ffi_call(targets[1], results)
-    return tuple(call(x, values, **_attributes(config, lattices)))
+    return tuple(call(x, values, **attributes(config, lattices)))
 
 
 def _splat_xla(x, values, *, config, lattices, targets):
@@ -265,7 +266,7 @@ def _gradient_shape(x, *fields, config, lattices, targets):
 def _gradient_kernel(x, *fields, config, lattices, targets):
     shape = (x.shape[0], config.dim, fields[0].shape[1], len(lattices))
     call = jax.ffi.ffi_call(targets[2], jax.ShapeDtypeStruct(shape, x.dtype))
-    return call(x, *fields, **_attributes(config, lattices))
+    return call(x, *fields, **attributes(config, lattices))
 
 
 def _gradient_xla(x, *fields, config, lattices, targets):
