@@ -511,13 +511,19 @@ ffi::Error read_results(ffi::RemainingRets& outs, const Lattices<ffi::NativeType
 
 // What a gather reads: the geometry (`read_geometry`) and its fields, one per lattice, each
 // [nodes_l, C] with one C.
+template <typename T>
+struct GatherInputs {
+  Geometry<T> g;
+  const T* data[3] = {};
+  int64_t channels = 0;
+};
+
 template <ffi::DataType DT>
 ffi::Error read_gather(const ffi::Buffer<DT>& x, ffi::RemainingArgs& fields,
                        ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
-                       ffi::Span<const double> offset, Geometry<ffi::NativeType<DT>>* g,
-                       const ffi::NativeType<DT>** data, int64_t* channels) {
+                       ffi::Span<const double> offset, GatherInputs<ffi::NativeType<DT>>* in) {
   const int count = static_cast<int>(fields.size());
-  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, g);
+  if (auto error = read_geometry(x.dimensions(), count, shape, origin, offset, &in->g);
       error.failure()) {
     return error;
   }
@@ -525,12 +531,12 @@ ffi::Error read_gather(const ffi::Buffer<DT>& x, ffi::RemainingArgs& fields,
     auto field = fields.get<ffi::Buffer<DT>>(l);
     if (!field.has_value()) return ffi::Error::InvalidArgument("hat kernel: field type");
     const auto f_dims = field->dimensions();
-    if (f_dims.size() != 2 || f_dims[0] != g->lats.lat[l].nodes ||
-        (l > 0 && f_dims[1] != *channels)) {
+    if (f_dims.size() != 2 || f_dims[0] != in->g.lats.lat[l].nodes ||
+        (l > 0 && f_dims[1] != in->channels)) {
       return ffi::Error::InvalidArgument("hat kernel: fields must be [nodes, C], one C");
     }
-    *channels = f_dims[1];
-    data[l] = field->typed_data();
+    in->channels = f_dims[1];
+    in->data[l] = field->typed_data();
   }
   return ffi::Error::Success();
 }
@@ -577,15 +583,14 @@ ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingAr
                        double dx) {
   using T = ffi::NativeType<DT>;
   const int count = static_cast<int>(fields.size());
-  Geometry<T> g;
-  const T* data[3];
-  int64_t channels = 0;
-  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &g, data, &channels);
-      error.failure()) {
+  GatherInputs<T> in;
+  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &in); error.failure()) {
     return error;
   }
+  const Geometry<T>& g = in.g;
   const Lattices<T>& lats = g.lats;
   const int64_t points = g.points;
+  const int64_t channels = in.channels;
   const auto o_dims = out->dimensions();
   const bool shape_ok = ((o_dims.size() == 2 && count == 1) ||
                          (o_dims.size() == 3 && o_dims[2] == count)) &&
@@ -594,8 +599,9 @@ ffi::Error gather_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::RemainingAr
     return ffi::Error::InvalidArgument("hat kernel: result must be [N, C] or [N, C, lattices]");
   }
   return with_sizes(g.dim, channels, [&](auto d, auto c) {
-    gather_rows<T, decltype(d)::value, decltype(c)::value>(
-        pool, x.typed_data(), data, points, g.origin, static_cast<T>(dx), lats, out->typed_data());
+    gather_rows<T, decltype(d)::value, decltype(c)::value>(pool, x.typed_data(), in.data, points,
+                                                           g.origin, static_cast<T>(dx), lats,
+                                                           out->typed_data());
   });
 }
 
@@ -607,22 +613,19 @@ ffi::Error gather_gradient_call(ffi::ThreadPool pool, ffi::Buffer<DT> x,
                                 ffi::Span<const int64_t> shape, ffi::Span<const double> origin,
                                 ffi::Span<const double> offset, double dx) {
   using T = ffi::NativeType<DT>;
-  const int count = static_cast<int>(fields.size());
-  Geometry<T> g;
-  const T* data[3];
-  int64_t channels = 0;
-  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &g, data, &channels);
-      error.failure()) {
+  GatherInputs<T> in;
+  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &in); error.failure()) {
     return error;
   }
+  const Geometry<T>& g = in.g;
   const auto o_dims = out->dimensions();
   if (o_dims.size() != 4 || o_dims[0] != g.points || o_dims[1] != g.dim ||
-      o_dims[2] != channels || o_dims[3] != count) {
+      o_dims[2] != in.channels || o_dims[3] != g.lats.count) {
     return ffi::Error::InvalidArgument("hat kernel: gradient must be [N, d, C, lattices]");
   }
-  return with_sizes(g.dim, channels, [&](auto d, auto c) {
+  return with_sizes(g.dim, in.channels, [&](auto d, auto c) {
     gather_gradient_rows<T, decltype(d)::value, decltype(c)::value>(
-        pool, x.typed_data(), data, g.points, g.origin, static_cast<T>(dx), g.lats,
+        pool, x.typed_data(), in.data, g.points, g.origin, static_cast<T>(dx), g.lats,
         out->typed_data());
   });
 }
