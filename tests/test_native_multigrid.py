@@ -91,15 +91,18 @@ def test_the_native_solve_takes_the_xla_iterations(shape, rng):
 
 
 def _regions(shape):
-    """Two fluid regions of `shape`: a dam-break corner block plus a thin floor layer and a
-    single cell at the far end of a row; then a column elsewhere. Most rows hold no fluid,
-    and most of the others only part of a row (the kernel works on each row's span)."""
+    """Three fluid regions of `shape`: a dam-break corner block plus a thin floor layer and a
+    single cell at the far end of a row; the same moved by one cell along the rows, as a
+    liquid moves between steps; then a column elsewhere. Most rows hold no fluid, and most
+    of the others only part of a row (the kernel works on each row's span)."""
     index = np.indices(shape)
     first = (index[0] < shape[0] // 3) & (index[-1] < shape[-1] // 2)
     first |= index[1] == 0 if len(shape) == 3 else index[0] == shape[0] - 1
     first[(0,) * (len(shape) - 1) + (shape[-1] - 1,)] = True
+    moved = np.zeros_like(first)
+    moved[..., 1:] = first[..., :-1]
     second = (abs(index[0] - shape[0] // 2) <= 1) & (index[-1] >= shape[-1] - 3)
-    return first, second
+    return first, moved, second
 
 
 @pytest.mark.parametrize("shape", SHAPES)

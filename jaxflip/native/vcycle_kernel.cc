@@ -13,10 +13,11 @@
 // differentiated (it is only applied inside `lax.custom_linear_solve`), so only values are
 // computed here. `JaxflipMGPCG*` runs the whole preconditioned CG around the cycle.
 //
-// Only the solved cells change, so every pass after a call's first (which zeroes the
-// scratch and finds, per row, the span from its first to its last solved cell) runs over
-// those spans alone. A liquid fills a small part of its box (a 3D dam break ~10 % of the
-// cells), and sweeping whole rows had made the solve 3x slower than it needed to be.
+// Only the solved cells change, so every pass after a call's first (which clears the last
+// call's spans in the scratch and finds, per row, the span from its first to its last solved
+// cell, widened to whole vectors) runs over those spans alone. A liquid fills a small part
+// of its box (a 3D dam break ~10 % of the cells), and sweeping whole rows had made the solve
+// 3x slower than it needed to be.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -139,6 +140,11 @@ class Team {
 };
 
 // ---------------------------------------------------------------------------------------
+// A row (i, j) of a level: along axes 0 and 1.
+struct RowIndex {
+  int32_t i, j;
+};
+
 // One level of the hierarchy. Cell arrays are row-major [n0, n1, n2]; the iterates z live in
 // a copy with a zero halo of one cell on each side of the axes that have faces (the domain
 // outside the grid is p = 0, and non-fluid cells stay 0), so the stencil needs no branches.
@@ -154,11 +160,14 @@ struct Level {
   T* r;               // right-hand side [n0 n1 n2] (level 0: the input)
   T* residual;        // [n0 n1 n2]
   // The solved cells of row q = i n1 + j lie in [lo[q], hi[q]); `active` lists the rows with
-  // any, and `active_cells` counts the cells of their spans. Every pass but the zeroing at
-  // the start of a call runs over these spans only: a dam break solves for ~10 % of a 3D
-  // box, and everything outside the spans stays 0 (see `zero_and_find_spans`).
+  // any, as (i, j) (so that no pass divides to find them), and `active_cells` counts the
+  // cells of their spans. Every pass but the zeroing at the start of a call runs over these
+  // spans only: a dam break solves for ~10 % of a 3D box, and everything outside the spans
+  // stays 0 (see `zero_and_find_spans`). The vectors are the scratch's (`Scratch`), lent to
+  // the call: at the next call's start they still hold this call's spans, the only cells it
+  // wrote.
   std::vector<int32_t> lo, hi;
-  std::vector<int64_t> active;
+  std::vector<RowIndex> active;
   int64_t active_cells = 0;
 
   int64_t cells() const { return n[0] * n[1] * n[2]; }
@@ -230,8 +239,9 @@ template <typename T, typename F>
 double sum_spans(Team& team, const Level<T>& level, const F& row) {
   return sum_chunks(team, static_cast<int64_t>(level.active.size()), span_chunks(level),
                     [&](int64_t a) {
-                      const int64_t q = level.active[a];
-                      return row(q / level.n[1], q % level.n[1], level.lo[q], level.hi[q]);
+                      const RowIndex row_index = level.active[a];
+                      const int64_t q = row_index.i * level.n[1] + row_index.j;
+                      return row(row_index.i, row_index.j, level.lo[q], level.hi[q]);
                     });
 }
 
@@ -448,27 +458,54 @@ void prolong_correction(Team& team, Level<T>& fine, const Level<T>& coarse) {
   });
 }
 
+// Spans are widened to a multiple of this many cells (within the row): the passes' loops
+// then run whole vectors, without a scalar remainder. A 3D 32^3 dam break's spans are ~13
+// cells long, so most of a pass had been remainder iterations. The cells added are not
+// solved for, and every pass leaves such a cell 0: the smoothers scale by omega / diagonal,
+// which is 0 there, and the residual, restriction and prolongation write 0 where the
+// diagonal is 0.
+constexpr int64_t kSpanLanes = 8;
+
 // At the start of a call: the iterates, right-hand sides and residuals of every level set to
-// 0 (the scratch holds the last call's, whose solved cells may have been others), and each
-// row's span of solved cells found from the diagonal. The passes after this only write inside
-// the spans, so everything outside them stays 0, as the stencils need.
+// 0, and each row's span of solved cells found from the diagonal. The passes after this only
+// write inside the spans, so everything outside them stays 0, as the stencils need. So only
+// the last call's spans (`Level::lo`, `hi` on entry; none after the scratch was allocated)
+// hold values to clear. Zeroing the whole of every level's four arrays, and the CG's own
+// vectors, had been most of a call's fixed cost: a 3D 32^3 dam-break solve stopped after 0
+// iterations now takes a fifth less (performance.md, section 39). `padded_extra`, where
+// given, is one more padded array of the level (the CG's search direction) cleared on the
+// same spans.
 template <typename T>
-void zero_and_find_spans(Team& team, Level<T>& L, bool zero_r) {
+void zero_and_find_spans(Team& team, Level<T>& L, bool zero_r, T* padded_extra = nullptr) {
   const int64_t n2 = L.n[2];
-  L.lo.assign(L.rows(), 0);
-  L.hi.assign(L.rows(), 0);
+  if (static_cast<int64_t>(L.lo.size()) != L.rows()) {  // fresh scratch: all zero
+    L.lo.assign(L.rows(), 0);
+    L.hi.assign(L.rows(), 0);
+  }
   for_rows(team, L, [&](int64_t i, int64_t j) {
     const int64_t q = i * L.n[1] + j, cell = q * n2;
     T* z = L.z + L.padded_row(i, j);
     T* z_next = L.z_next + L.padded_row(i, j);
-    for (int64_t k = 0; k < n2; ++k) z[k] = z_next[k] = L.residual[cell + k] = T(0);
+    for (int64_t k = L.lo[q]; k < L.hi[q]; ++k) {
+      z[k] = z_next[k] = L.residual[cell + k] = T(0);
+    }
     if (zero_r) {
-      for (int64_t k = 0; k < n2; ++k) L.r[cell + k] = T(0);
+      for (int64_t k = L.lo[q]; k < L.hi[q]; ++k) L.r[cell + k] = T(0);
+    }
+    if (padded_extra != nullptr) {
+      T* extra = padded_extra + L.padded_row(i, j);
+      for (int64_t k = L.lo[q]; k < L.hi[q]; ++k) extra[k] = T(0);
     }
     const T* d = L.diagonal + cell;
     int64_t lo = 0, hi = n2;
     while (lo < n2 && !(d[lo] > T(0))) ++lo;
     while (hi > lo && !(d[hi - 1] > T(0))) --hi;
+    if (lo < hi) {  // widen to whole vectors, moving the start back where the row ends
+      const int64_t vectors = (hi - lo + kSpanLanes - 1) / kSpanLanes;
+      const int64_t count = std::min<int64_t>(vectors * kSpanLanes, n2);
+      lo = std::min<int64_t>(lo, n2 - count);
+      hi = lo + count;
+    }
     L.lo[q] = static_cast<int32_t>(lo < hi ? lo : 0);
     L.hi[q] = static_cast<int32_t>(lo < hi ? hi : 0);
   });
@@ -476,7 +513,8 @@ void zero_and_find_spans(Team& team, Level<T>& L, bool zero_r) {
   L.active_cells = 0;
   for (int64_t q = 0; q < L.rows(); ++q) {
     if (L.hi[q] > L.lo[q]) {
-      L.active.push_back(q);
+      const auto i = static_cast<int32_t>(q / L.n[1]), j = static_cast<int32_t>(q % L.n[1]);
+      L.active.push_back(RowIndex{i, j});
       L.active_cells += L.hi[q] - L.lo[q];
     }
   }
@@ -500,25 +538,53 @@ void v_cycle(Team& team, std::vector<Level<T>>& levels, size_t l, int sweeps, in
   for (int s = 0; s < sweeps; ++s) jacobi_sweep(team, L);
 }
 
+// A level's spans between calls (see `Level::lo`).
+struct Spans {
+  std::vector<int32_t> lo, hi;
+  std::vector<RowIndex> active;
+};
+
 // Scratch kept between calls on the same thread, for the same level shapes: the halos of the
-// padded iterates are zeroed when the layout changes and never written afterwards.
+// padded iterates are zeroed when the layout changes and never written afterwards, and the
+// levels' spans say where the last call wrote.
 template <typename T>
-T* scratch(const std::vector<int64_t>& layout, size_t size) {
-  thread_local std::vector<int64_t> key;
-  thread_local std::vector<T> buffer;
-  if (key != layout || buffer.size() != size) {
-    key = layout;
-    buffer.assign(size, T(0));
+struct Scratch {
+  std::vector<int64_t> key;
+  std::vector<T> buffer;
+  std::vector<Spans> spans;
+};
+
+template <typename T>
+Scratch<T>& scratch(const std::vector<int64_t>& layout, size_t size, size_t levels) {
+  thread_local Scratch<T> s;
+  if (s.key != layout || s.buffer.size() != size || s.spans.size() != levels) {
+    s.key = layout;
+    s.buffer.assign(size, T(0));
+    s.spans.assign(levels, Spans{});
   }
-  return buffer.data();
+  return s;
 }
 
 // The hierarchy of one call: levels read from the call's arrays, their iterates and residuals
-// in the scratch, plus `extra_cells` more values of scratch for the caller.
+// in the scratch, plus `extra_cells` more values of scratch for the caller. The levels hold
+// the scratch's spans for the call and give them back when it ends.
 template <typename T>
 struct Hierarchy {
   std::vector<Level<T>> levels;
   T* extra = nullptr;
+  Scratch<T>* owner = nullptr;
+  Hierarchy() = default;
+  Hierarchy(const Hierarchy&) = delete;
+  Hierarchy& operator=(const Hierarchy&) = delete;
+  ~Hierarchy() {
+    if (owner == nullptr) return;
+    for (size_t l = 0; l < levels.size(); ++l) lend(levels[l], owner->spans[l]);
+  }
+  static void lend(Level<T>& level, Spans& spans) {
+    std::swap(level.lo, spans.lo);
+    std::swap(level.hi, spans.hi);
+    std::swap(level.active, spans.active);
+  }
 };
 
 template <ffi::DataType DT>
@@ -576,9 +642,12 @@ ffi::Error read_hierarchy(const ffi::RemainingArgs& arrays, int64_t dim, int64_t
   if (levels[0].cells() != fine_cells) {
     return ffi::Error::InvalidArgument("v-cycle: r and z must have the finest level's shape");
   }
-  T* next = scratch<T>(layout, workspace);
+  Scratch<T>& s = scratch<T>(layout, workspace, count);
+  T* next = s.buffer.data();
+  out->owner = &s;
   for (size_t l = 0; l < count; ++l) {
     Level<T>& L = levels[l];
+    Hierarchy<T>::lend(L, s.spans[l]);
     L.z = next;
     L.z_next = next + L.padded_cells();
     next += 2 * L.padded_cells();
@@ -678,28 +747,27 @@ ffi::Error mgpcg_call(ffi::ThreadPool pool, ffi::Buffer<DT> b, ffi::RemainingArg
   T* x = x_out->typed_data();
   const T* rhs = b.typed_data();
   Team team(pool);
-  for (size_t l = 0; l < levels.size(); ++l) zero_and_find_spans(team, levels[l], l > 0);
+  for (size_t l = 0; l < levels.size(); ++l) {
+    zero_and_find_spans(team, levels[l], l > 0, l == 0 ? d : nullptr);  // d = 0 everywhere
+  }
   L.r = r;
   const T scale = dim == 2 ? T(1) : T(0.5);
   const int sw = static_cast<int>(sweeps), csw = static_cast<int>(coarse_sweeps);
   const int64_t n1 = L.n[1], n2 = L.n[2];
 
-  // x = 0, r = b and d = 0 everywhere; r keeps b off the spans (A d is 0 there), so that
+  // x = 0 and r = b. r is only read on the spans, where b enters; off them A d is 0, so that
   // part of ||r||^2 is a constant.
-  const double b_norm2 = sum_rows(team, L, [&](int64_t i, int64_t j) {
-    const int64_t cell = (i * n1 + j) * n2;
-    T* __restrict__ dd = d + L.padded_row(i, j);
-    for (int64_t k = 0; k < n2; ++k) {
-      x[cell + k] = T(0);
-      r[cell + k] = rhs[cell + k];
-      dd[k] = T(0);
-    }
-    return dot_row(rhs + cell, rhs + cell, n2);
-  });
+  std::fill(x, x + cells, T(0));
   const double off_spans = sum_rows(team, L, [&](int64_t i, int64_t j) {
     const int64_t q = i * n1 + j, cell = q * n2;
     return dot_row(rhs + cell, rhs + cell, L.lo[q]) +
            dot_row(rhs + cell + L.hi[q], rhs + cell + L.hi[q], n2 - L.hi[q]);
+  });
+  const double b_norm2 = off_spans + sum_spans(team, L, [&](int64_t i, int64_t j, int64_t lo,
+                                                               int64_t hi) {
+    const int64_t cell = (i * n1 + j) * n2;
+    for (int64_t k = lo; k < hi; ++k) r[cell + k] = rhs[cell + k];
+    return dot_row(rhs + cell + lo, rhs + cell + lo, hi - lo);
   });
   const double threshold = tol * tol * b_norm2;
   // z = M^-1 r lands in the fine level's padded iterate; d = z, rz = r . z.
