@@ -193,3 +193,21 @@ def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
     assert trace_step.main(argv) == 0
     text = out.read_text()
     assert "## 2D 16x16" in text and f"| extrapolate | {kind} | grid |" in text
+
+
+def test_ab_kernels_renames_every_ffi_target_of_both_versions(tmp_path):
+    import ab_kernels
+
+    from jaxflip import native
+
+    targets = [name for names in native.TARGETS.values() for name in names.values()]
+    for version in ab_kernels.VERSIONS:
+        if version == "base" and not (ab_kernels.ROOT / ".git").exists():
+            continue  # the base sources come from git
+        sources = ab_kernels.kernel_sources(version, "HEAD", tmp_path / version)
+        assert {s.name for s in sources} == {s.name for s in native.SOURCES}
+        text = "".join(p.read_text() for p in (tmp_path / version).iterdir())
+        assert "Jaxflip" not in text
+        prefix = ab_kernels.PREFIX[version]
+        for name in targets:  # every target the Python side calls is defined, renamed
+            assert f"({name.replace('Jaxflip', prefix)}," in text
