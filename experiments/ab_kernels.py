@@ -3,8 +3,8 @@
     python experiments/ab_kernels.py --base HEAD~1                  # 2D 64^2 ... 3D 64^3
     python experiments/ab_kernels.py --base 1eb6411 --sizes 3:32 --rounds 60
 
-On a shared 2-core VM the same step measures 30-100 % slower in one minute than in the
-next (performance.md, sections 24 and 39), so two trees timed in separate processes, even
+On a shared 2-core VM the same step has measured up to 2.4x as long in one minute as in
+another (performance.md, sections 24 and 39), so two trees timed in separate processes, even
 alternating, differ by more than most kernel changes gain. Here the kernel sources of a git
 revision (`--base`) and of the working tree are each compiled into their own library, with
 every FFI target renamed (`JaxflipX` -> `AbBaseX`, `AbNewX`), and registered in the same
