@@ -8,7 +8,9 @@ another (performance.md, sections 24 and 39), so two trees timed in separate pro
 alternating, differ by more than most kernel changes gain. Here the kernel sources of a git
 revision (`--base`) and of the working tree are each compiled into their own library, with
 every FFI target renamed (`JaxflipX` -> `AbBaseX`, `AbNewX`), and registered in the same
-process. The Python code is this tree's for both: the experiment compares the kernels only.
+process. The Python code is this tree's for both: the experiment compares the kernels only,
+so the base revision's kernels must take the arguments and attributes this tree passes
+(a mismatch shows as an FFI error or a differing hash).
 
 For each size, on the dam break:
 
