@@ -45,6 +45,9 @@ from report import DEFAULT_SIZES, HERE, write_report
 ROOT = pathlib.Path(HERE).parent
 VERSIONS = ("base", "new")
 PREFIX = {"base": "AbBase", "new": "AbNew"}
+# native.TARGETS as this tree defines them (filled by `main`), kept while `use_version`
+# swaps them.
+TARGETS: dict = {}
 
 
 def kernel_sources(version: str, revision: str, folder: pathlib.Path) -> list[pathlib.Path]:
@@ -72,7 +75,7 @@ def kernel_sources(version: str, revision: str, folder: pathlib.Path) -> list[pa
     return sources
 
 
-def load_version(version: str, revision: str, folder: pathlib.Path, targets: dict) -> None:
+def load_version(version: str, revision: str, folder: pathlib.Path) -> None:
     """Compile and register `version`'s kernels under its renamed targets."""
     import jax
 
@@ -91,17 +94,17 @@ def load_version(version: str, revision: str, folder: pathlib.Path, targets: dic
     ]
     subprocess.run(command, check=True, capture_output=True)
     handle = ctypes.cdll.LoadLibrary(str(library))
-    for names in targets.values():
+    for names in TARGETS.values():
         for name in names.values():
             renamed = name.replace("Jaxflip", PREFIX[version])
             jax.ffi.register_ffi_target(renamed, jax.ffi.pycapsule(getattr(handle, renamed)), "cpu")
 
 
-def use_version(version: str, targets: dict) -> None:
+def use_version(version: str) -> None:
     """Make the next traces call `version`'s kernels."""
     from jaxflip import native
 
-    for dtype, names in targets.items():
+    for dtype, names in TARGETS.items():
         native.TARGETS[dtype] = {k: v.replace("Jaxflip", PREFIX[version]) for k, v in names.items()}
 
 
@@ -164,7 +167,7 @@ def compare_solve(scene, systems, rounds: int) -> dict:
 
     solvers, results = {}, {}
     for version in VERSIONS:
-        use_version(version, TARGETS)  # traced now, against this version's targets
+        use_version(version)  # traced now, against this version's targets
         solvers[version] = solver()
         results[version] = [jax.block_until_ready(solvers[version](*s)) for s in systems]
     difference = max(
@@ -193,7 +196,7 @@ def compare_step(scene, rounds: int) -> dict:
 
     steps, states = {}, {}
     for version in VERSIONS:
-        use_version(version, TARGETS)
+        use_version(version)
         steps[version] = jaxflip.make_step(scene.config)
         states[version] = jax.block_until_ready(steps[version](scene.state, scene.params))
     for _ in range(10):
@@ -251,9 +254,6 @@ def markdown(rows: list[dict], args, argv) -> str:
     return "\n".join(lines) + "\n"
 
 
-TARGETS: dict = {}
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -277,7 +277,7 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for version in VERSIONS:
-            load_version(version, args.base, pathlib.Path(folder), TARGETS)
+            load_version(version, args.base, pathlib.Path(folder))
         try:
             for size in args.sizes:
                 dim, resolution = map(int, size.split(":"))
