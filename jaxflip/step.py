@@ -23,6 +23,9 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
 11. dismiss         escaped / too fast / non-finite -> not alive  (removepoint wrangle)
 12. reseed          optional: particle counts per cell kept in a band (after the substeps)
 
+Steps 8-11 are `advance.advance`: with the FLIP transfer and no colliders, one compiled pass
+over the particles (from 8,192 of them; see `native.advance_particles`).
+
 `make_step(config)` binds the static configuration and returns a jitted, pure
 `step(state, params) -> state` that advances `config.dt` in equal substeps. The solid
 geometry (domain walls, `config.colliders` as open face fractions and solid cells) is
@@ -44,11 +47,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxflip import advect as advection
 from jaxflip import (
+    advance,
     boundary,
-    collide,
-    dismiss,
     extrapolate,
     forces,
     projection,
@@ -111,24 +112,10 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     )
     u_new = boundary.enforce_boundary(u_new, solid_face)
 
-    if apic:
-        v_new, affine = transfer.g2p_apic(x, v, affine, alive, u_new, config)
-        u_at_x = v_new
-    else:
-        v_new, u_at_x = transfer.g2p(x, v, alive, u_old, u_new, params.flip_ratio, config)
-    u_advect = advection.velocity(x, u_new, u_at_x, v_new, dt, config)
-    x_new, v_new = collide.advance_and_collide_walls(
-        x, u_advect, v_new, alive, dt, params.collision_damping, params.friction, config
+    x_new, v_new, affine, alive_new, moved2 = advance.advance(
+        x, v, affine, alive, u_old, u_new, params, dt, config
     )
-    if config.colliders:
-        x_new, v_new = collide.collide_colliders(
-            x_new, v_new, alive, params.collision_damping, params.friction, config
-        )
-        x_new = collide.clamp_to_domain(x_new, alive, config)
-    alive_new = dismiss.dismiss(x_new, v_new, alive, config, x_start=x)
-
-    displacement2 = jnp.where(alive, rows.row_norm2(x_new - x), 0.0)
-    max_cfl = jnp.sqrt(jnp.max(lax.stop_gradient(displacement2))) / config.dx
+    max_cfl = jnp.sqrt(lax.stop_gradient(moved2)) / config.dx
     stats = dataclasses.replace(
         StepStats.zeros(x.dtype),
         cg_iterations=info.iterations,

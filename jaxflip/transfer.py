@@ -116,13 +116,7 @@ def g2p(
         if config.transfer_kernels == "native":
             # One pass over the points for all axes: the new velocity and its change as the
             # two channels of each face field (for XLA's gather two 1D fields measured faster).
-            # Sampling u_new and u_old as they are instead, without this stack, measured no
-            # faster in the step (experiments/results/performance.md, section 22).
-            fields = [
-                jnp.stack([new.reshape(-1), (new - old).reshape(-1)], axis=1)
-                for new, old in zip(u_new, u_old, strict=True)
-            ]
-            sampled = native.interpolate_faces(x, fields, config)
+            sampled = native.interpolate_faces(x, native.flip_fields(u_old, u_new), config)
             u_pic, v_flip = sampled[:, 0, :], v + sampled[:, 1, :]
         else:
             pic, change = [], []

@@ -2,13 +2,16 @@
 the fluid mark, the body-force accelerations and the velocity extrapolation, with XLA's
 derivatives.
 
-Four sources (and a shared header, `two_threads.h`), built into one library:
+Four sources (and two shared headers, `two_threads.h` and `walls.h`), built into one
+library:
 
 - `hat_kernel.cc`, the hat-kernel transfers and the gradient of the interpolant. XLA:CPU
   turns `grid.scatter` and `grid.gather` into 2^d scatter-add or gather loops that each
   re-read the stencil's index and weight arrays; at 3D 64^3 the dam break's P2G took ~26 ms
   of a ~95 ms step that way. The kernel computes the same sums in one pass over the points,
-  on two threads for large inputs (experiments/results/performance.md, section 9).
+  on two threads for large inputs (experiments/results/performance.md, section 9). It also
+  holds the end of a substep without colliders (`advance.advance`: G2P, the advection
+  velocity, the move and walls of `walls.h`, the dismissal) in one pass (section 41).
 - `vcycle_kernel.cc`, the multigrid V-cycle of `jaxflip.multigrid` and the whole MGPCG
   iteration of `projection.conjugate_gradient` around it. XLA runs the cycle as dozens of
   small loops per level, each a pass over memory; after the transfers it was more than half
@@ -53,6 +56,9 @@ How they are used:
   `Config.multigrid_kernel == "native"` (`multigrid.native_solve`), and `v_cycle(r,
   levels, ...)` the preconditioner alone. A solve is never differentiated: reverse and
   forward mode solve one more system with the same operator, by the same kernel.
+- `advance_particles(x, v, alive, u_old, u_new, ...)` is `advance.advance` without
+  colliders, from `ADVANCE_KERNEL_MIN_POINTS` particles: its values are the composition's
+  bit for bit, its derivative the composition's.
 - `move_particles(x, u, v, alive, ...)` is that move and the walls, and
   `extrapolate_component(values, valid, solid, layers, reference)` the extrapolation, each
   with the derivative of the XLA expression (the caller's `reference`), as for the
@@ -104,7 +110,7 @@ SOURCES = tuple(
         "extrapolate_kernel.cc",
     )
 )
-HEADERS = (pathlib.Path(__file__).with_name("two_threads.h"),)
+HEADERS = tuple(pathlib.Path(__file__).with_name(name) for name in ("two_threads.h", "walls.h"))
 # -ffp-contract=off: no multiply-adds the source does not ask for, so the sums are the XLA
 # expressions' where the kernels promise that. -fno-trapping-math: the kernels' loops are
 # selects around operations that are done unconditionally (a division by a diagonal that
@@ -134,6 +140,7 @@ TARGETS = {
         "extrapolate": "JaxflipExtrapolateF32",
         "mark_fluid": "JaxflipMarkFluidF32",
         "accelerations": "JaxflipAccelerationsF32",
+        "advance": "JaxflipAdvanceParticlesF32",
     },
     np.dtype(np.float64): {
         "splat": "JaxflipHatSplatF64",
@@ -146,6 +153,7 @@ TARGETS = {
         "extrapolate": "JaxflipExtrapolateF64",
         "mark_fluid": "JaxflipMarkFluidF64",
         "accelerations": "JaxflipAccelerationsF64",
+        "advance": "JaxflipAdvanceParticlesF64",
     },
 }
 MAX_CHANNELS = 4
@@ -372,6 +380,18 @@ def splat_face_velocity(x, v, alive, config: Config) -> tuple[jnp.ndarray, ...]:
     NaN is NaN). Equal to `splat_faces` of those particles' (v_a, 1) bit for bit.
     """
     return _dispatch("splat_velocity", x, (v, alive), config, face_lattices(config))
+
+
+def flip_fields(u_old, u_new) -> list[jnp.ndarray]:
+    """G2P's d face fields [M_a, 2]: (u_new, u_new - u_old) of each face, side by side.
+
+    One gather of both channels reads a corner pair's four values from one cache line; two
+    arrays gathered separately measured no faster in the step (performance.md, sections 22
+    and 33), however the stacks cost."""
+    return [
+        jnp.stack([new.reshape(-1), (new - old).reshape(-1)], axis=1)
+        for new, old in zip(u_new, u_old, strict=True)
+    ]
 
 
 def contributes(x, v, alive) -> jnp.ndarray:
@@ -633,6 +653,107 @@ def _native_move(reference, attributes, x, u, v, alive, dt, damping, friction):
 def _native_move_jvp(reference, attributes, primals, tangents):
     # As for the transfers: the value from the kernel, the tangent from the XLA expression.
     value = _native_move(reference, attributes, *primals)
+    _, tangent = jax.jvp(reference, primals, tangents)
+    return value, tangent
+
+
+ADVECTIONS = {"rk2": 0, "euler": 1, "particle": 2}  # hat_kernel.cc's `Advection`
+# Particles from which the fused pass takes the call: where its pass splits between two
+# threads (two_threads.h's 2 kMinPointsPerThread). There it saves two of the three kernels'
+# hand-overs to XLA's pool and XLA's own two-thread passes (the substep's end 0.78-0.94x the
+# time at 2D 128^2, 3D 32^3 and 64^3); on one thread the composition was as fast or faster
+# (1.00-1.07x at 2D 64^2). experiments/results/performance.md, section 41.
+ADVANCE_KERNEL_MIN_POINTS = 8192
+
+
+def advance_particles(x, v, alive, u_old, u_new, scalars, config: Config, reference):
+    """The end of a substep without colliders, `reference(x, v, alive, u_old, u_new,
+    *scalars)`, by the compiled kernel (hat_kernel.cc's `advance_call`) where it takes the
+    call (from `ADVANCE_KERNEL_MIN_POINTS` particles): G2P's gather and FLIP blend, the
+    advection velocity, the move with the walls, the dismissal and the largest squared
+    displacement, in one pass over the particles.
+
+    Args:
+      x, v: [N, d] positions [m] and velocities [m/s]; alive: [N] bool.
+      u_old, u_new: the MAC velocity before and after the projection [m/s], d face arrays.
+      scalars: (flip_ratio, dt [s], damping, friction), [] each.
+      reference: the XLA expression, returning (x [N, d], v [N, d], alive [N] bool, largest
+        |x_new - x|^2 over the live particles [] m^2); lowered where the kernel does not run
+        and the derivative everywhere.
+
+    Returns: what `reference` returns, the positions to the expression's rounding (see
+    hat_kernel.cc).
+    """
+    from jaxflip import collide  # collide builds on this module
+
+    scalars = tuple(jnp.asarray(s) for s in scalars)
+    usable = (
+        config.transfer_kernels == "native"
+        and x.dtype in TARGETS
+        and x.ndim == 2
+        and x.shape[1] in (2, 3)
+        and x.shape[0] >= ADVANCE_KERNEL_MIN_POINTS
+        and len(u_new) == len(u_old) == x.shape[1]
+        and config.wall_response in RESPONSES
+        and config.advection in ADVECTIONS
+        and {a.dtype for a in (x, v, *u_old, *u_new, *scalars)} == {x.dtype}
+        and alive.dtype == jnp.bool_
+    )
+    if not _kernel_runs(usable):
+        return reference(x, v, alive, u_old, u_new, *scalars)
+    dtype = np.dtype(x.dtype)
+    low, high = collide.wall_bounds(config, dtype)
+    domain_low = np.asarray(config.origin, dtype)
+    domain_high = domain_low + np.asarray(config.domain_size, dtype)
+    attributes = (
+        *(tuple(float(b) for b in box) for box in (low, high, domain_low, domain_high)),
+        float(dtype.type(config.kill_speed**2)),
+        RESPONSES[config.wall_response],
+        ADVECTIONS[config.advection],
+    )
+    operands = (x, v, alive, tuple(u_old), tuple(u_new), *scalars)
+    return _native_advance(reference, attributes, config, *operands)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _native_advance(reference, attributes, config, x, v, alive, u_old, u_new, *scalars):
+    low, high, domain_low, domain_high, kill2, response, advection = attributes
+    target = TARGETS[np.dtype(x.dtype)]["advance"]
+
+    def kernel(x, v, alive, u_old, u_new, *scalars):
+        results = (
+            jax.ShapeDtypeStruct(x.shape, x.dtype),
+            jax.ShapeDtypeStruct(x.shape, x.dtype),
+            jax.ShapeDtypeStruct(alive.shape, jnp.bool_),
+            jax.ShapeDtypeStruct((), x.dtype),
+        )
+        call = jax.ffi.ffi_call(target, results, vmap_method="sequential")
+        return tuple(
+            call(
+                x,
+                v,
+                alive,
+                *scalars,
+                *flip_fields(u_old, u_new),
+                **linear.attributes(config, face_lattices(config)),
+                low=np.asarray(low, np.float64),
+                high=np.asarray(high, np.float64),
+                domain_low=np.asarray(domain_low, np.float64),
+                domain_high=np.asarray(domain_high, np.float64),
+                kill2=kill2,
+                response=np.int64(response),
+                advection=np.int64(advection),
+            )
+        )
+
+    operands = (x, v, alive, u_old, u_new, *scalars)
+    return jax.lax.platform_dependent(*operands, cpu=kernel, default=reference)
+
+
+@_native_advance.defjvp
+def _native_advance_jvp(reference, attributes, config, primals, tangents):
+    # As for the move: the value from the kernel, the tangent from the XLA expression.
+    value = _native_advance(reference, attributes, config, *primals)
     _, tangent = jax.jvp(reference, primals, tangents)
     return value, tangent
 

@@ -14,14 +14,18 @@
 // equals d one-lattice calls bit for bit. P2G's call takes its operator's own arrays: the
 // splat of the live particles' velocities (`LiveVelocity`). The gather's derivative with
 // respect to the points is the gradient call's (`gather_gradient_rows`); jaxflip/native
-// gives every other derivative from the pure-JAX reference.
+// gives every other derivative from the pure-JAX reference. `advance_call` is the end of a
+// substep (G2P, the advection velocity, the walls, the dismissal) in one pass over the points,
+// with the gathers' sums.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
 #include "two_threads.h"
+#include "walls.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -663,6 +667,234 @@ ffi::Error splat_velocity_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
   });
 }
 
+// ---------------------------------------------------------------------------------------
+// The particles' update from the projected grid, the end of a substep without colliders
+// (jaxflip/advance.py), in one pass over the particles where the step made three kernel
+// calls and XLA's passes between them. Per particle, the operations of the composition:
+//   (pic, change) = the stacked fields (u_new, u_new - u_old) at x        (G2P's gather)
+//   v' = live ? flip (v + change) + (1 - flip) pic : v                      (the FLIP blend)
+//   u_move = rk2: u_new at x + (dt / 2) pic; euler: pic; particle: v'       (advect.velocity)
+//   (x_out, v_out) = move_one(x, u_move, v')                                (walls.h)
+//   alive_out = live, inside the domain, |v_out|^2 < kill^2, x, x_out, v_out finite
+//   (dismiss.dismiss), and the largest |x_out - x|^2 over the live particles (the CFL),
+//   leaving out a NaN one (XLA's max over an array with NaN depends on the order).
+// The gathers sum their corners in gather_rows' order, so pic, change and the RK2 sample are
+// its sums bit for bit; the blend and the midpoint round as XLA:CPU rounds those lines (a
+// multiply-add where it contracts one, `mul_add`).
+using jaxflip::mul_add;
+using jaxflip::Response;
+
+enum Advection : int64_t { kRK2 = 0, kEuler = 1, kParticle = 2 };
+
+template <typename T>
+struct AdvanceInputs {
+  T flip, dt, damping, friction;
+  T low[3], high[3];                 // the walls' box (collide.wall_bounds)
+  T domain_low[3], domain_high[3];   // the domain, outside which a particle is dismissed
+  T kill2;                           // kill_speed^2
+};
+
+template <typename T>
+inline bool finite(T a) {
+  return std::abs(a) <= std::numeric_limits<T>::max();  // false for NaN and +-inf
+}
+
+// The points [begin, end); returns the largest |x_out - x|^2 of the live ones whose move is
+// not NaN (0 if none).
+template <typename T, int D, Response R, Advection A>
+T advance_range(const T* __restrict x, const T* __restrict v, const bool* __restrict alive,
+                const T* const* fields, int64_t begin, int64_t end, const T* origin, T dx,
+                const Lattices<T>& lats, const AdvanceInputs<T>& in, T* __restrict x_out,
+                T* __restrict v_out, bool* __restrict alive_out) {
+  Block<T, D> st;
+  BlockAxes<T, D> axes;
+  T pic[kBlock][D], change[kBlock][D], midpoint[kBlock][D], move[kBlock][D];
+  const T keep = T(1) - in.flip;
+  const T half_dt = T(0.5) * in.dt;
+  T domain_low[kBlock * D], domain_high[kBlock * D];  // the domain's box, once per point
+  for (int i = 0; i < kBlock * D; ++i) {
+    domain_low[i] = in.domain_low[i % D];
+    domain_high[i] = in.domain_high[i % D];
+  }
+  T largest = T(0);
+  for (int64_t first = begin; first < end; first += kBlock) {
+    const int count = static_cast<int>(end - first < kBlock ? end - first : kBlock);
+    block_axes<T, D>(x + first * D, count, origin, dx, lats, &axes);
+    for (int l = 0; l < D; ++l) {
+      block_corners<T, D>(axes, count, lats, l, &st);
+      const T* __restrict field = fields[l];
+      for (int p = 0; p < count; ++p) {
+        T sum[2] = {T(0), T(0)};
+        for (int m = 0; m < (1 << (D - 1)); ++m) {
+          const T* node = field + st.index[2 * m][p] * 2;
+          const T lower = st.weight[2 * m][p], upper = st.weight[2 * m + 1][p];
+          for (int j = 0; j < 2; ++j) sum[j] += lower * node[j];
+          for (int j = 0; j < 2; ++j) sum[j] += upper * node[2 + j];
+        }
+        pic[p][l] = sum[0];
+        change[p][l] = sum[1];
+      }
+    }
+    for (int p = 0; p < count; ++p) {
+      const bool live = alive[first + p];
+      for (int k = 0; k < D; ++k) {
+        const T vp = v[(first + p) * D + k];
+        const T blended = mul_add(in.flip, vp + change[p][k], keep * pic[p][k]);
+        change[p][k] = live ? blended : vp;  // from here on: the particle's new velocity
+        midpoint[p][k] = mul_add(half_dt, pic[p][k], x[(first + p) * D + k]);
+      }
+    }
+    if (A == kRK2) {
+      block_axes<T, D>(&midpoint[0][0], count, origin, dx, lats, &axes);
+      for (int l = 0; l < D; ++l) {
+        block_corners<T, D>(axes, count, lats, l, &st);
+        const T* __restrict field = fields[l];
+        for (int p = 0; p < count; ++p) {
+          T sum = T(0);
+          for (int m = 0; m < (1 << (D - 1)); ++m) {
+            const T* node = field + st.index[2 * m][p] * 2;
+            sum += st.weight[2 * m][p] * node[0];
+            sum += st.weight[2 * m + 1][p] * node[2];
+          }
+          move[p][l] = sum;
+        }
+      }
+    }
+    for (int p = 0; p < count; ++p) {
+      const int64_t q = first + p;
+      const T* u = A == kRK2 ? move[p] : A == kEuler ? pic[p] : change[p];
+      jaxflip::move_one<T, D, R>(x + q * D, u, change[p], alive[q], in.dt, in.damping,
+                                 in.friction, in.low, in.high, x_out + q * D, v_out + q * D);
+    }
+    // The dismissal and the displacement: first each coordinate's tests, in one flat loop
+    // over the block's count * D values (it vectorises), then each particle's.
+    const int64_t values = static_cast<int64_t>(count) * D;
+    const T* xo = x_out + first * D;
+    const T* vo = v_out + first * D;
+    const T* xs = x + first * D;
+    bool ok[kBlock * D];
+    for (int64_t i = 0; i < values; ++i) {
+      ok[i] = (xo[i] >= domain_low[i]) & (xo[i] <= domain_high[i]) & finite(xo[i]) &
+              finite(vo[i]) & finite(xs[i]);
+    }
+    T moved[kBlock];
+    for (int p = 0; p < count; ++p) {
+      bool kept = alive[first + p];
+      T speed2 = T(0), moved2 = T(0);
+      for (int k = 0; k < D; ++k) {
+        const int64_t i = p * D + k;
+        kept = kept & ok[i];
+        speed2 = k == 0 ? vo[i] * vo[i] : mul_add(vo[i], vo[i], speed2);
+        const T step = xo[i] - xs[i];
+        moved2 = k == 0 ? step * step : mul_add(step, step, moved2);
+      }
+      alive_out[first + p] = kept & (speed2 < in.kill2);
+      // A NaN move is left out: that particle is dismissed (its x_out is not finite).
+      moved[p] = alive[first + p] && moved2 == moved2 ? moved2 : T(0);
+    }
+    for (int p = 0; p < count; ++p) largest = moved[p] > largest ? moved[p] : largest;
+  }
+  return largest;
+}
+
+template <typename T, int D, Response R, Advection A>
+T advance_all(ffi::ThreadPool& pool, const T* x, const T* v, const bool* alive,
+              const T* const* fields, int64_t points, const T* origin, T dx,
+              const Lattices<T>& lats, const AdvanceInputs<T>& in, T* x_out, T* v_out,
+              bool* alive_out) {
+  T largest[2] = {T(0), T(0)};
+  jaxflip::over_two_threads(pool, points, [&](int64_t begin, int64_t end, int part) {
+    largest[part] = advance_range<T, D, R, A>(x, v, alive, fields, begin, end, origin, dx, lats,
+                                              in, x_out, v_out, alive_out);
+  });
+  return largest[1] > largest[0] ? largest[1] : largest[0];
+}
+
+// x, v [N, d], alive [N], the scalars flip, dt, damping, friction, and the d stacked face
+// fields [M_a, 2] of (u_new, u_new - u_old); results x_out, v_out [N, d], alive_out [N] and
+// the largest squared displacement [] (`advance_range`).
+template <ffi::DataType DT>
+ffi::Error advance_call(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                        ffi::Buffer<ffi::PRED> alive, ffi::Buffer<DT> flip, ffi::Buffer<DT> dt,
+                        ffi::Buffer<DT> damping, ffi::Buffer<DT> friction,
+                        ffi::RemainingArgs fields, ffi::Result<ffi::Buffer<DT>> x_out,
+                        ffi::Result<ffi::Buffer<DT>> v_out,
+                        ffi::Result<ffi::Buffer<ffi::PRED>> alive_out,
+                        ffi::Result<ffi::Buffer<DT>> moved2, ffi::Span<const int64_t> shape,
+                        ffi::Span<const double> origin, ffi::Span<const double> offset,
+                        double dx, ffi::Span<const double> low, ffi::Span<const double> high,
+                        ffi::Span<const double> domain_low, ffi::Span<const double> domain_high,
+                        double kill2, int64_t response, int64_t advection) {
+  using T = ffi::NativeType<DT>;
+  GatherInputs<T> g_in;
+  if (auto error = read_gather<DT>(x, fields, shape, origin, offset, &g_in); error.failure()) {
+    return error;
+  }
+  const Geometry<T>& g = g_in.g;
+  const int dim = g.dim;
+  const int64_t points = g.points;
+  if (g.lats.count != dim || g_in.channels != 2) {
+    return ffi::Error::InvalidArgument("advance kernel: d face fields [M_a, 2]");
+  }
+  const auto v_dims = v.dimensions();
+  if (v_dims.size() != 2 || v_dims[0] != points || v_dims[1] != dim ||
+      alive.dimensions().size() != 1 || alive.dimensions()[0] != points) {
+    return ffi::Error::InvalidArgument("advance kernel: v must be [N, d] and alive [N]");
+  }
+  if (flip.element_count() != 1 || dt.element_count() != 1 || damping.element_count() != 1 ||
+      friction.element_count() != 1 || moved2->element_count() != 1) {
+    return ffi::Error::InvalidArgument("advance kernel: flip, dt, damping, friction are scalars");
+  }
+  for (const auto* bound : {&low, &high, &domain_low, &domain_high}) {
+    if (static_cast<int>(bound->size()) != dim) {
+      return ffi::Error::InvalidArgument("advance kernel: the boxes need d entries");
+    }
+  }
+  if ((response != jaxflip::kReflect && response != jaxflip::kThesis) || advection < kRK2 ||
+      advection > kParticle) {
+    return ffi::Error::InvalidArgument("advance kernel: unknown response or advection");
+  }
+  AdvanceInputs<T> in;
+  in.flip = flip.typed_data()[0];
+  in.dt = dt.typed_data()[0];
+  in.damping = damping.typed_data()[0];
+  in.friction = friction.typed_data()[0];
+  for (int k = 0; k < dim; ++k) {
+    in.low[k] = static_cast<T>(low[k]);
+    in.high[k] = static_cast<T>(high[k]);
+    in.domain_low[k] = static_cast<T>(domain_low[k]);
+    in.domain_high[k] = static_cast<T>(domain_high[k]);
+  }
+  in.kill2 = static_cast<T>(kill2);
+  T* largest = moved2->typed_data();
+  auto run = [&](auto d, auto r, auto a) {
+    *largest = advance_all<T, decltype(d)::value, decltype(r)::value, decltype(a)::value>(
+        pool, x.typed_data(), v.typed_data(), alive.typed_data(), g_in.data, points, g.origin,
+        static_cast<T>(dx), g.lats, in, x_out->typed_data(), v_out->typed_data(),
+        alive_out->typed_data());
+  };
+  auto for_response = [&](auto d, auto a) {
+    if (response == jaxflip::kReflect) {
+      run(d, std::integral_constant<Response, jaxflip::kReflect>{}, a);
+    } else {
+      run(d, std::integral_constant<Response, jaxflip::kThesis>{}, a);
+    }
+  };
+  auto for_dim = [&](auto d) {
+    switch (advection) {
+      case kRK2: for_response(d, std::integral_constant<Advection, kRK2>{}); break;
+      case kEuler: for_response(d, std::integral_constant<Advection, kEuler>{}); break;
+      default: for_response(d, std::integral_constant<Advection, kParticle>{}); break;
+    }
+  };
+  if (dim == 2) {
+    for_dim(std::integral_constant<int, 2>{});
+  } else {
+    for_dim(std::integral_constant<int, 3>{});
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // One handler per operation and precision. The lattice attributes hold one row of d entries
@@ -706,3 +938,29 @@ JAXFLIP_HAT_GATHER(JaxflipHatGatherGradientF64, gather_gradient_call, ffi::F64)
                                     .RemainingRets() JAXFLIP_HAT_ATTRS);
 JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF32, ffi::F32)
 JAXFLIP_HAT_SPLAT_VELOCITY(JaxflipHatSplatVelocityF64, ffi::F64)
+
+#define JAXFLIP_HAT_ADVANCE(name, DT)                                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, advance_call<DT>,                               \
+                                ffi::Ffi::Bind()                                      \
+                                    .Ctx<ffi::ThreadPool>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()                    \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .Arg<ffi::Buffer<DT>>()                           \
+                                    .RemainingArgs()                                  \
+                                    .Ret<ffi::Buffer<DT>>()                           \
+                                    .Ret<ffi::Buffer<DT>>()                           \
+                                    .Ret<ffi::Buffer<ffi::PRED>>()                    \
+                                    .Ret<ffi::Buffer<DT>>() JAXFLIP_HAT_ATTRS         \
+                                    .Attr<ffi::Span<const double>>("low")             \
+                                    .Attr<ffi::Span<const double>>("high")            \
+                                    .Attr<ffi::Span<const double>>("domain_low")      \
+                                    .Attr<ffi::Span<const double>>("domain_high")     \
+                                    .Attr<double>("kill2")                            \
+                                    .Attr<int64_t>("response")                        \
+                                    .Attr<int64_t>("advection"));
+JAXFLIP_HAT_ADVANCE(JaxflipAdvanceParticlesF32, ffi::F32)
+JAXFLIP_HAT_ADVANCE(JaxflipAdvanceParticlesF64, ffi::F64)
