@@ -33,14 +33,13 @@ import ctypes
 import hashlib
 import os
 import pathlib
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
-from report import DEFAULT_SIZES, HERE, write_report
+from report import DEFAULT_SIZES, HERE, host, write_report
 
 ROOT = pathlib.Path(HERE).parent
 VERSIONS = ("base", "new")
@@ -62,12 +61,14 @@ def kernel_sources(version: str, revision: str, folder: pathlib.Path) -> list[pa
             text = path.read_text()
         else:
             relative = path.relative_to(ROOT).as_posix()
-            text = subprocess.run(
+            shown = subprocess.run(
                 ["git", "-C", str(ROOT), "show", f"{revision}:{relative}"],
-                check=True,
                 capture_output=True,
                 text=True,
-            ).stdout
+            )
+            if shown.returncode != 0:  # a file this tree added: the revision's do not need it
+                continue
+            text = shown.stdout
         target = folder / path.name
         target.write_text(text.replace("Jaxflip", PREFIX[version]))
         if path.suffix == ".cc":
@@ -75,8 +76,9 @@ def kernel_sources(version: str, revision: str, folder: pathlib.Path) -> list[pa
     return sources
 
 
-def load_version(version: str, revision: str, folder: pathlib.Path) -> None:
-    """Compile and register `version`'s kernels under its renamed targets."""
+def load_version(version: str, revision: str, folder: pathlib.Path) -> list[str]:
+    """Compile and register `version`'s kernels under its renamed targets; returns the
+    targets this tree calls that the version does not define (a kernel added since)."""
     import jax
 
     from jaxflip import native
@@ -94,10 +96,15 @@ def load_version(version: str, revision: str, folder: pathlib.Path) -> None:
     ]
     subprocess.run(command, check=True, capture_output=True)
     handle = ctypes.cdll.LoadLibrary(str(library))
+    missing = []
     for names in TARGETS.values():
         for name in names.values():
             renamed = name.replace("Jaxflip", PREFIX[version])
+            if not hasattr(handle, renamed):
+                missing.append(name)
+                continue
             jax.ffi.register_ffi_target(renamed, jax.ffi.pycapsule(getattr(handle, renamed)), "cpu")
+    return missing
 
 
 def use_version(version: str) -> None:
@@ -231,7 +238,7 @@ def markdown(rows: list[dict], args, argv) -> str:
         "# Two versions of the compiled kernels, side by side in one process",
         "",
         f"`python experiments/ab_kernels.py {' '.join(argv)}`  ",
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, float32, the "
+        f"{host()}, jax {jax.__version__}, float32, the "
         f"default dam break. base: the kernels of `{args.base}`; new: the working tree's. "
         "Solve: `native.mgpcg` to the configured tolerance on 10 pressure systems of the first "
         f"40 steps, median of {args.rounds} alternating rounds. Step: the jitted step, 5 steps "
@@ -277,7 +284,15 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for version in VERSIONS:
-            load_version(version, args.base, pathlib.Path(folder))
+            missing = load_version(version, args.base, pathlib.Path(folder))
+            if missing:
+                print(
+                    f"the {version} kernels ({args.base if version == 'base' else 'this tree'}) "
+                    f"lack targets this tree's step calls: {', '.join(missing)}; compare "
+                    "against a revision that defines them",
+                    file=sys.stderr,
+                )
+                return 2
         try:
             for size in args.sizes:
                 dim, resolution = map(int, size.split(":"))

@@ -22,12 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
+
+from report import host
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
@@ -94,7 +95,7 @@ def markdown(rows: list[dict], args) -> str:
     return (
         "# Forward benchmark: dam break\n\n"
         f"`python experiments/benchmark.py {' '.join(sys.argv[1:])}`  \n"
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{host()}, "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, "
         f"{args.steps} timed steps after {args.warmup} warm-up steps, "
         f"default dt and solver settings ({jaxflip.Config.preconditioner} PCG, "

@@ -24,12 +24,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
+
+from report import host
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "3:32", "3:64")
@@ -463,7 +464,7 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
         "# jaxflip vs PhiFlow FLIP: dam break side by side",
         "",
         f"`python experiments/benchmark.py {' '.join(argv)}`  ",
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with "
+        f"{host()}, shared with "
         "other jobs while this ran (timings are noisy; both simulators were timed in the same "
         "process, alternating step by step, so they saw the same load), "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, {phiflow_flip.version()} "

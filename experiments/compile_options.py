@@ -19,13 +19,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 
-from report import write_report
+from report import host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EMITTERS = {
@@ -138,7 +137,7 @@ def markdown(steps: list[dict], gradients: list[dict], argv, rounds: int) -> str
         "# XLA:CPU's two loop emitters: compile time and step time",
         "",
         f"`python experiments/compile_options.py {' '.join(argv)}`".replace(" `", "`"),
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on cpu. "
+        f"{host()}, jax {jax.__version__} on cpu. "
         "'default': XLA:CPU's fusion emitters (what users get); 'older': "
         "`xla_cpu_use_fusion_emitters=false` (what the test suite compiles with, "
         "`tests/conftest.py`). Both compiled in one process, as per-program compiler options.",

@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
 
-from report import write_report
+from report import host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 MODES = ("back to back", "spin", "sleep", "evict caches", "PhiFlow step")
@@ -114,7 +113,7 @@ def markdown(results: list[dict], argv) -> str:
         "# The step after a pause",
         "",
         f"`python experiments/idle_gap.py {' '.join(argv)}`".replace(" `", "`"),
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on cpu, float32, "
+        f"{host()}, jax {jax.__version__} on cpu, float32, "
         "the dam break of `compare_phiflow.py`. ms per jaxflip step, one median per round "
         "(20 steps each), by what ran before each step; the gap is one PhiFlow step's time "
         "(20 ms without PhiFlow).",

@@ -16,13 +16,11 @@ operations) of `--rounds` calls. Writes experiments/results/multigrid_kernel.md.
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import sys
 import time
 
-from report import kernel_comparison_args, write_report
+from report import host, kernel_comparison_args, write_report
 
 KERNELS = ("xla", "native")
 
@@ -138,7 +136,7 @@ def markdown(rows, args) -> str:
         "# The multigrid V-cycle: XLA operations against the compiled kernel",
         "",
         f"`python experiments/multigrid_kernel.py {' '.join(sys.argv[1:])}`  ",
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on "
+        f"{host()}, jax {jax.__version__} on "
         f"{jax.devices()[0].platform}, float32, dam break with 2^d particles per cell, warmed "
         f"up for 5 steps. Both settings of `Config.multigrid_kernel` were timed alternately in "
         f"one process, {args.rounds} rounds; the transfers use the compiled kernels in both.",

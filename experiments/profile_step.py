@@ -15,12 +15,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
 import statistics
 import sys
 import time
 
-from report import write_report
+from report import host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -181,7 +180,7 @@ def markdown(results, argv) -> str:
     out = [
         "# Where the time goes: one dam-break step, operator by operator\n",
         f"`python experiments/profile_step.py {' '.join(argv)}`  ",
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{host()}, "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32. Each operator is "
         "jitted alone on the inputs of a warmed-up dam-break state (median of repeated "
         "calls); 'whole step' is the jitted `step` itself, so the operators' sum minus it is "

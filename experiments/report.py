@@ -11,6 +11,32 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
 
 
+def host() -> str:
+    """The machine in words for a report's header: CPU model, its widest vector extension
+    and the core count ("AMD EPYC (AVX2, FMA), 2 cores"). Two hosts of this project ran the
+    same step 1.9x apart (performance.md, section 39), so a table names its host."""
+    import platform
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and value.strip():
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass  # not Linux: the platform's name only
+    widest = {"avx512f": "AVX-512", "avx2": "AVX2", "avx": "AVX", "asimd": "NEON"}
+    extensions = [name for flag, name in widest.items() if flag in flags][:1]  # the widest
+    if "fma" in flags:
+        extensions.append("FMA")
+    described = f"{model} ({', '.join(extensions)})" if extensions else model
+    return f"{described}, {os.cpu_count()} cores"
+
+
 def write_report(text: str, path: str) -> None:
     """Write `text` to `path` (creating its folder) and print it."""
     os.makedirs(os.path.dirname(path), exist_ok=True)

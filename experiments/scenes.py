@@ -18,8 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
+
+from report import host
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENES = ("lighthouse", "bridge", "farm_house", "beach", "dam_break_plane")
@@ -108,7 +109,7 @@ def write_table(rows: list[dict], path: str, command: str) -> None:
         "# Collision scenes",
         "",
         f"`{command}`  ",
-        f"{platform.machine()}, {os.cpu_count()} cores (shared), jax {jax.__version__} on "
+        f"{host()} (shared), jax {jax.__version__} on "
         f"{jax.default_backend()}, float32. Wall time per simulated second is the steady "
         "state (first frame, which compiles, left out); timings were taken on a loaded "
         "machine and are noisy.",

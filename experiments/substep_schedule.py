@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
 
-from report import HERE, write_report
+from report import HERE, host, write_report
 
 BLOCK = 5  # steps timed one by one per round and schedule
 
@@ -58,7 +57,7 @@ def markdown(results: dict, args) -> str:
         "",
         f"`python experiments/substep_schedule.py --sizes {' '.join(args.sizes)} "
         f"--rounds {args.rounds}`  ",
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on "
+        f"{host()}, jax {jax.__version__} on "
         f"{jax.default_backend()}, float32, default dt and solver settings, 2^d particles "
         f"per cell; {args.rounds} rounds of {BLOCK} steps per schedule, alternating.",
         "",

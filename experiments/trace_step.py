@@ -26,13 +26,12 @@ import glob
 import gzip
 import json
 import os
-import platform
 import re
 import sys
 import tempfile
 import time
 
-from report import write_report
+from report import host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 # An instruction of the compiled HLO: name, result type, and its metadata's op_name.
@@ -134,7 +133,7 @@ def markdown(results, argv, top: int) -> str:
     out = [
         "# Inside the step: XLA:CPU's trace, thunk by thunk\n",
         f"`python experiments/trace_step.py {' '.join(argv)}`  ",
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{host()}, "
         f"jax {jax.__version__} on {jax.devices()[0].platform}, float32, the default dam "
         "break. ms are per step, summed over a thunk's executions; thunks overlap on the two "
         "threads, so the sums exceed the wall time (see the script's docstring). "

@@ -18,13 +18,11 @@ Writes experiments/results/transfer_kernels.md.
 from __future__ import annotations
 
 import math
-import os
-import platform
 import statistics
 import sys
 import time
 
-from report import kernel_comparison_args, write_report
+from report import host, kernel_comparison_args, write_report
 
 KERNELS = ("xla", "native")
 
@@ -115,7 +113,7 @@ def markdown(op_rows, step_rows, args) -> str:
         "# XLA's scatter and gather against the compiled transfer kernels",
         "",
         f"`python experiments/transfer_kernels.py {' '.join(sys.argv[1:])}`  ",
-        f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on "
+        f"{host()}, jax {jax.__version__} on "
         f"{jax.devices()[0].platform}, float32, dam break with 2^d particles per cell. "
         f"Both settings of `Config.transfer_kernels` were timed alternately in one process, "
         f"{args.rounds} rounds.",

@@ -211,3 +211,28 @@ def test_ab_kernels_renames_every_ffi_target_of_both_versions(tmp_path):
         prefix = ab_kernels.PREFIX[version]
         for name in targets:  # every target the Python side calls is defined, renamed
             assert f"({name.replace('Jaxflip', prefix)}," in text
+
+
+def test_the_fused_advance_comparison_finds_the_same_particles(tmp_path):
+    import fused_advance
+
+    from jaxflip import native
+
+    if not native.available():
+        pytest.skip(f"native kernel unavailable: {native.unavailable_reason()}")
+    out = tmp_path / "fused.md"
+    threshold = native.ADVANCE_KERNEL_MIN_POINTS
+    assert fused_advance.main(["--sizes", "2:16", "--rounds", "1", "--out", str(out)]) == 0
+    assert native.ADVANCE_KERNEL_MIN_POINTS == threshold  # restored
+    row = next(line for line in out.read_text().splitlines() if line.startswith("| 2D 16^2"))
+    cells = row.split(" | ")
+    composed, fused = cells[-1].rstrip(" |").split(" / ")
+    assert composed == fused  # the same particles after 40 steps, bit for bit
+    assert all(float(t) > 0 for t in cells[2].split(" / ") + cells[4].split(" / "))
+
+
+def test_a_report_names_its_host():
+    from report import host
+
+    described = host()
+    assert described.endswith(f", {os.cpu_count()} cores") and len(described) > len(" cores")
