@@ -15,8 +15,8 @@
 // with the wall response "reflect" or "thesis" of collide.collision_response. A NaN stays
 // a NaN (no comparison holds for it; min and max keep it, as jnp.clip does). XLA:CPU
 // contracts a * b + c into one multiply-add on a CPU with FMA instructions; so does
-// `mul_add` here (the library is otherwise built with -ffp-contract=off), which makes the
-// positions XLA's bit for bit. The velocities of particles that touch a wall agree to float
+// walls.h's `mul_add` (the library is otherwise built with -ffp-contract=off), which makes
+// the positions XLA's bit for bit. The velocities of particles that touch a wall agree to float
 // rounding: XLA normalises the normal with the CPU's approximate reciprocal square root and
 // two Newton steps, this kernel with a square root and a division. Only values are computed
 // here; jaxflip/native gives the call the derivative of the pure-JAX reference.
@@ -37,7 +37,6 @@ namespace {
 
 using jaxflip::kReflect;
 using jaxflip::kThesis;
-using jaxflip::mul_add;
 using jaxflip::Response;
 
 // Most particles touch no wall: they keep v, and clipping leaves their x' as it is (a NaN
