@@ -678,11 +678,11 @@ def advance_particles(x, v, alive, u_old, u_new, scalars, config: Config, refere
       u_old, u_new: the MAC velocity before and after the projection [m/s], d face arrays.
       scalars: (flip_ratio, dt [s], damping, friction), [] each.
       reference: the XLA expression, returning (x [N, d], v [N, d], alive [N] bool, largest
-        |x_new - x|^2 over the live particles [] m^2); lowered where the kernel does not run
-        and the derivative everywhere.
+        |x_new - x|^2 [m^2] over the live particles whose move is not NaN); lowered where the
+        kernel does not run, and the derivative everywhere.
 
-    Returns: what `reference` returns, the positions to the expression's rounding (see
-    hat_kernel.cc).
+    Returns: what `reference` returns, bit for bit where XLA:CPU rounds as hat_kernel.cc
+    assumes (multiply-adds where it contracts them; tests/test_native_advance.py checks it).
     """
     from jaxflip import collide  # collide builds on this module
 
