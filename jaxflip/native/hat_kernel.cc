@@ -711,7 +711,7 @@ T advance_range(const T* __restrict x, const T* __restrict v, const bool* __rest
   T pic[kBlock][D], change[kBlock][D], midpoint[kBlock][D], move[kBlock][D];
   const T keep = T(1) - in.flip;
   const T half_dt = T(0.5) * in.dt;
-  T domain_low[kBlock * D], domain_high[kBlock * D];  // the domain's box, once per point
+  T domain_low[kBlock * D], domain_high[kBlock * D];  // the box, repeated for a block
   for (int i = 0; i < kBlock * D; ++i) {
     domain_low[i] = in.domain_low[i % D];
     domain_high[i] = in.domain_high[i % D];
