@@ -20,14 +20,12 @@ Writes experiments/results/fused_advance.md.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import os
 import statistics
 import sys
 import time
 
-from report import HERE, host, write_report
+from report import host, kernel_comparison_args, write_report
 
 SIZES = ("2:64", "2:128", "3:32", "3:64")
 VERSIONS = ("composed", "fused")
@@ -137,21 +135,14 @@ def markdown(rows: list[dict], args, argv) -> str:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", default=list(SIZES))
-    parser.add_argument("--rounds", type=int, default=40)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "fused_advance.md"))
-    args = parser.parse_args(argv)
+    args = kernel_comparison_args(
+        __doc__.splitlines()[0], "fused_advance.md", argv, sizes=SIZES, rounds=40
+    )
+    if args is None:
+        return 1
 
     import jax
 
-    from jaxflip import native
-
-    if not native.available():
-        print(
-            f"the compiled kernels are unavailable: {native.unavailable_reason()}", file=sys.stderr
-        )
-        return 1
     rows = []
     for size in args.sizes:
         dim, resolution = map(int, size.split(":"))

@@ -45,12 +45,15 @@ def write_report(text: str, path: str) -> None:
     print(text)
 
 
-def kernel_comparison_args(description: str, report_name: str, argv=None):
-    """Parse `--sizes`, `--rounds` and `--out` of an XLA-against-compiled-kernel comparison;
-    None (with the reason on stderr) where the compiled kernels are unavailable."""
+def kernel_comparison_args(
+    description: str, report_name: str, argv=None, *, sizes=DEFAULT_SIZES, rounds: int = 15
+):
+    """Parse `--sizes`, `--rounds` and `--out` (defaults `sizes`, `rounds`, results/
+    `report_name`) of a comparison of compiled kernels; None (with the reason on stderr)
+    where the compiled kernels are unavailable."""
     parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--sizes", nargs="+", default=list(DEFAULT_SIZES))
-    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--sizes", nargs="+", default=list(sizes))
+    parser.add_argument("--rounds", type=int, default=rounds)
     parser.add_argument("--out", default=os.path.join(HERE, "results", report_name))
     args = parser.parse_args(argv)
     from jaxflip import native
