@@ -32,7 +32,15 @@ def velocity(
     """
     with jax.named_scope("advect"):
         if config.advection == "rk2":
-            midpoint = x + 0.5 * dt * u_at_x
+            # Column by column, so that XLA:CPU (its default loop emitters) contracts every
+            # x + (dt / 2) u into one multiply-add, as the compiled end of a substep does
+            # (`native.advance_particles`): over the [N, 3] rows sliced from G2P's [N, 2, 3]
+            # gather it left the third column's unfused on an AVX-512 host, for some N
+            # (700 and 4096, not 25,183; performance.md, section 43).
+            half_dt = 0.5 * dt
+            midpoint = jnp.stack(
+                [x[:, k] + half_dt * u_at_x[:, k] for k in range(x.shape[1])], axis=1
+            )
             return sample_velocity(u, midpoint, config)
         if config.advection == "euler":
             return u_at_x

@@ -44,18 +44,29 @@ def _params(dim, dtype):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params)
 
 
-def _composed(config):
-    """`advance` with the composition forced (the kernel's reference)."""
+# Both versions are compiled with XLA:CPU's default loop emitters, the users' (conftest gives
+# the suite the older ones, which compile faster): the kernel rounds as XLA rounds with
+# those. On an AVX-512 host the older emitters left one column in three of the RK2 midpoint
+# x + (dt / 2) u unfused into a multiply-add (3D, whatever the expression's form), which the
+# default ones fuse in every column (performance.md, section 43).
+USERS_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def _composed(config, jit=True):
+    """`advance` with the composition forced (the kernel's reference), jitted or not."""
 
     def run(x, v, affine, alive, u_old, u_new, params, dt):
         scalars = (params.flip_ratio, dt, params.collision_damping, params.friction)
         return advance._composed(x, v, affine, alive, u_old, u_new, *scalars, config)
 
-    return jax.jit(run)
+    return jax.jit(run, compiler_options=USERS_EMITTERS) if jit else run
 
 
-def _fused(config):
-    return jax.jit(lambda *args: advance.advance(*args, config))
+def _fused(config, jit=True):
+    def run(*args):
+        return advance.advance(*args, config)
+
+    return jax.jit(run, compiler_options=USERS_EMITTERS) if jit else run
 
 
 @pytest.fixture(autouse=True)
@@ -145,7 +156,8 @@ def test_the_fused_pass_has_the_composition_derivative(dim):
         return jax.jit(f)
 
     args = (x, v, u_old, u_new, jnp.asarray(0.9), jnp.asarray(0.7), jnp.asarray(0.2))
-    ours_loss, reference_loss = loss(_fused(config)), loss(_composed(config))
+    ours_loss = loss(_fused(config, jit=False))
+    reference_loss = loss(_composed(config, jit=False))
     assert "JaxflipAdvanceParticles" in ours_loss.lower(*args).as_text()
     np.testing.assert_allclose(ours_loss(*args), reference_loss(*args), rtol=1e-14)
     ours = jax.grad(ours_loss, argnums=range(7))(*args)
