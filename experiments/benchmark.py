@@ -7,8 +7,9 @@
 
 Each case runs in its own subprocess so its peak memory (max resident set size) is its own.
 Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
-and `--warmup` steps, particle-steps per second, compile seconds (first call), mean CG
-iterations per projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
+and `--warmup` steps, particle-steps per second, compile seconds (first call; the compiled
+kernels' library is built, or loaded from its cache, before), mean CG iterations per
+projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
 With several `--transfer-kernels` (`Config.transfer_kernels`) each size runs once per
 kernel, one after the other, so the rows of one size compare like with like.
 
@@ -40,10 +41,13 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -
     import numpy as np
 
     import jaxflip
+    from jaxflip import native
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, transfer_kernels=kernels)
     step = jaxflip.make_step(scene.config)
+    if kernels == "native":  # built once per machine (or loaded): not the step's compile
+        native.available()
     tick = time.perf_counter()
     state = jax.block_until_ready(step(scene.state, scene.params))
     compile_s = time.perf_counter() - tick

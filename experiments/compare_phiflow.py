@@ -214,6 +214,18 @@ def _front(x, dx: float) -> float:
     return analysis.surge_front(x, None, dx=dx)
 
 
+def ready_kernels() -> float:
+    """Builds (or loads from JAXFLIP_CACHE_DIR) jaxflip's compiled kernels; seconds taken.
+
+    Once per machine and source: a first call builds the library (~1 minute), later ones
+    load it. Done before anything is timed, so that no compile time below includes it."""
+    from jaxflip import native
+
+    tick = time.perf_counter()
+    native.available()
+    return time.perf_counter() - tick
+
+
 def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
     """Forward comparison of one size in this process (see the module docstring)."""
     import jax
@@ -506,7 +518,14 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
     lines += [
         "",
         "ms/step: median over the timed steps (min–max in the JSON). Compile s: trace + "
-        "lower + XLA compile of one step, ahead of time. XLA peak MB: temporaries + "
+        "lower + XLA compile of one step, ahead of time"
+        + (
+            f" (jaxflip's compiled kernels were built or loaded from their cache before, in "
+            f"{ceiling['kernels_ready_s']:.1f} s: once per machine and source)"
+            if "kernels_ready_s" in ceiling
+            else ""
+        )
+        + ". XLA peak MB: temporaries + "
         "arguments + outputs of the compiled step (`memory_analysis()`), the same process. "
         "Peak RSS: each simulator alone in a child process (build, compile, "
         f"{args.warmup} steps; Python, JAX and, for PhiFlow, phiml included). CG iterations: "
@@ -705,7 +724,10 @@ def main(argv=None, command=None) -> int:
     import phiflow_flip
 
     phiflow_flip.load()
+    kernels_s = ready_kernels()
+    print(f"compiled kernels ready in {kernels_s:.1f} s", flush=True)
     ceiling = bandwidth(int(args.bandwidth_gib * 2**30))
+    ceiling["kernels_ready_s"] = kernels_s
     print(
         f"bandwidth: {ceiling['dram_gbs']:.1f} GB/s (numpy {ceiling['numpy_copy_gbs']:.1f}, "
         f"xla {ceiling['xla_copy_gbs']:.1f}), cache {ceiling['cache_copy_gbs']:.1f} GB/s",

@@ -236,3 +236,20 @@ def test_a_report_names_its_host():
 
     described = host()
     assert described.endswith(f", {os.cpu_count()} cores") and len(described) > len(" cores")
+
+
+def test_a_benchmark_row_times_the_step_after_the_kernels_are_ready(monkeypatch):
+    """benchmark.run_case builds or loads the compiled kernels before it times the first
+    call (a first build takes about a minute and is not the step's compile), and reports a
+    row of positive times."""
+    import benchmark
+
+    from jaxflip import native
+
+    calls = []
+    available = native.available
+    monkeypatch.setattr(native, "available", lambda: calls.append("kernels") or available())
+    row = benchmark.run_case(2, 16, steps=2, warmup=1, kernels="native")
+    assert calls  # before anything was timed: run_case calls it ahead of the first step
+    assert row["particles"] > 0 and row["ms_per_step"] > 0 and row["compile_s"] > 0
+    assert compare_phiflow.ready_kernels() >= 0
