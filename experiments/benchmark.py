@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from report import host
+from report import host, ready_kernels
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
@@ -41,13 +41,12 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -
     import numpy as np
 
     import jaxflip
-    from jaxflip import native
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, transfer_kernels=kernels)
     step = jaxflip.make_step(scene.config)
     if kernels == "native":  # built once per machine (or loaded): not the step's compile
-        native.available()
+        ready_kernels()
     tick = time.perf_counter()
     state = jax.block_until_ready(step(scene.state, scene.params))
     compile_s = time.perf_counter() - tick

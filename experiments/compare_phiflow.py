@@ -30,7 +30,7 @@ import subprocess
 import sys
 import time
 
-from report import host
+from report import host, ready_kernels
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "3:32", "3:64")
@@ -212,18 +212,6 @@ def _front(x, dx: float) -> float:
     from jaxflip import analysis
 
     return analysis.surge_front(x, None, dx=dx)
-
-
-def ready_kernels() -> float:
-    """Builds (or loads from JAXFLIP_CACHE_DIR) jaxflip's compiled kernels; seconds taken.
-
-    Once per machine and source: a first call builds the library (~1 minute), later ones
-    load it. Done before anything is timed, so that no compile time below includes it."""
-    from jaxflip import native
-
-    tick = time.perf_counter()
-    native.available()
-    return time.perf_counter() - tick
 
 
 def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
@@ -468,7 +456,7 @@ def _disagrees(derivative, central_difference) -> bool:
     return derivative * central_difference < 0 or large > 2 * small
 
 
-def markdown(rows, grads, ceiling, args, argv) -> str:
+def markdown(rows, grads, ceiling, kernels_s: float, args, argv) -> str:
     import jax
     import phiflow_flip
 
@@ -518,14 +506,9 @@ def markdown(rows, grads, ceiling, args, argv) -> str:
     lines += [
         "",
         "ms/step: median over the timed steps (min–max in the JSON). Compile s: trace + "
-        "lower + XLA compile of one step, ahead of time"
-        + (
-            f" (jaxflip's compiled kernels were built or loaded from their cache before, in "
-            f"{ceiling['kernels_ready_s']:.1f} s: once per machine and source)"
-            if "kernels_ready_s" in ceiling
-            else ""
-        )
-        + ". XLA peak MB: temporaries + "
+        "lower + XLA compile of one step, ahead of time (jaxflip's compiled kernels were "
+        f"built or loaded from their cache before, in {kernels_s:.1f} s: once per machine "
+        "and source). XLA peak MB: temporaries + "
         "arguments + outputs of the compiled step (`memory_analysis()`), the same process. "
         "Peak RSS: each simulator alone in a child process (build, compile, "
         f"{args.warmup} steps; Python, JAX and, for PhiFlow, phiml included). CG iterations: "
@@ -727,7 +710,6 @@ def main(argv=None, command=None) -> int:
     kernels_s = ready_kernels()
     print(f"compiled kernels ready in {kernels_s:.1f} s", flush=True)
     ceiling = bandwidth(int(args.bandwidth_gib * 2**30))
-    ceiling["kernels_ready_s"] = kernels_s
     print(
         f"bandwidth: {ceiling['dram_gbs']:.1f} GB/s (numpy {ceiling['numpy_copy_gbs']:.1f}, "
         f"xla {ceiling['xla_copy_gbs']:.1f}), cache {ceiling['cache_copy_gbs']:.1f} GB/s",
@@ -765,11 +747,12 @@ def main(argv=None, command=None) -> int:
         grads.append(row)
         print(f"{size} gradient: {json.dumps(row)}", flush=True)
     command = command if command is not None else ["--compare", "phiflow", *(argv or [])]
-    text = markdown(rows, grads, ceiling, args, command)
+    text = markdown(rows, grads, ceiling, kernels_s, args, command)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         f.write(text)
     with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-        json.dump({"bandwidth": ceiling, "forward": rows, "gradient": grads}, f, indent=2)
+        record = {"kernels_ready_s": kernels_s, "bandwidth": ceiling}
+        json.dump(record | {"forward": rows, "gradient": grads}, f, indent=2)
     print(text)
     return 0

@@ -1,14 +1,29 @@
 """The one way the experiment scripts publish a report: write it, then print it. Also the
-command line shared by the kernel comparisons (`transfer_kernels.py`, `multigrid_kernel.py`)."""
+command line shared by the kernel comparisons (`transfer_kernels.py`, `multigrid_kernel.py`),
+and the compiled kernels made ready before a benchmark times anything."""
 
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
+
+
+def ready_kernels() -> float:
+    """Builds (or loads from JAXFLIP_CACHE_DIR) jaxflip's compiled kernels; seconds taken.
+
+    Once per machine and source: a first call builds the library (~1 minute), later ones
+    load it. The benchmarks call it before they time anything, so that no compile time
+    includes it."""
+    from jaxflip import native
+
+    tick = time.perf_counter()
+    native.available()
+    return time.perf_counter() - tick
 
 
 def host() -> str:

@@ -13,6 +13,9 @@ _given = os.environ.get("XLA_FLAGS", "").split()
 _named = {flag.split("=")[0] for flag in _given}
 _added = [flag for flag in _SUITE_FLAGS if flag.split("=")[0] not in _named]
 os.environ["XLA_FLAGS"] = " ".join(_given + _added)
+# The compiler option that gives one program the users' default emitters back (it overrides
+# the flag above): `jax.jit(f, compiler_options=USERS_EMITTERS)`.
+USERS_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
 
 import jax  # noqa: E402
 

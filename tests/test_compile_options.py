@@ -22,10 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import USERS_EMITTERS
 
 import jaxflip
-
-USERS_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
 
 # (dim, resolution, scene options, steps), bit for bit: the native kernels, the ghost-fluid
 # surface, 3D.

@@ -243,6 +243,7 @@ def test_a_benchmark_row_times_the_step_after_the_kernels_are_ready(monkeypatch)
     call (a first build takes about a minute and is not the step's compile), and reports a
     row of positive times."""
     import benchmark
+    import report
 
     from jaxflip import native
 
@@ -252,4 +253,4 @@ def test_a_benchmark_row_times_the_step_after_the_kernels_are_ready(monkeypatch)
     row = benchmark.run_case(2, 16, steps=2, warmup=1, kernels="native")
     assert calls  # before anything was timed: run_case calls it ahead of the first step
     assert row["particles"] > 0 and row["ms_per_step"] > 0 and row["compile_s"] > 0
-    assert compare_phiflow.ready_kernels() >= 0
+    assert report.ready_kernels() >= 0

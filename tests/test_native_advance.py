@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import USERS_EMITTERS
 
 from jaxflip import advance, grid, native
 from jaxflip.config import Config
@@ -49,9 +50,6 @@ def _params(dim, dtype):
 # those. On an AVX-512 host the older emitters left one column in three of the RK2 midpoint
 # x + (dt / 2) u unfused into a multiply-add (3D, whatever the expression's form), which the
 # default ones fuse in every column (performance.md, section 43).
-USERS_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
-
-
 def _composed(config, jit=True):
     """`advance` with the composition forced (the kernel's reference), jitted or not."""
 
