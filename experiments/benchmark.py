@@ -9,7 +9,11 @@ Each case runs in its own subprocess so its peak memory (max resident set size) 
 Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
 and `--warmup` steps, particle-steps per second, compile seconds (first call; the compiled
 kernels' library is built, or loaded from its cache, before), mean CG iterations per
-projection, peak RSS. Writes experiments/results/benchmark.md (and .json).
+projection, peak RSS. Then the same steps as one call of `jaxflip.rollout` (a `lax.scan`, the
+way `jaxflip run` advances a frame), `--rollout-rounds` times from the same state: ms per
+step of the median round, without the per-call cost (Python, the arguments and outputs,
+waking the caller) that timing steps one by one adds to every step.
+Writes experiments/results/benchmark.md (and .json).
 With several `--transfer-kernels` (`Config.transfer_kernels`) each size runs once per
 kernel, one after the other, so the rows of one size compare like with like.
 The host's copy bandwidth (`report.bandwidth`, a `--bandwidth-gib` float32 array) is measured
@@ -38,8 +42,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
 
 
-def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -> dict:
-    """Benchmark one dam break in this process; returns a row of the table."""
+def run_case(
+    dim: int, resolution: int, steps: int, warmup: int, kernels: str, rollout_rounds: int = 3
+) -> dict:
+    """Benchmark one dam break in this process; returns a row of the table.
+
+    `rollout_rounds` (0: not measured) times `steps` steps as one `jaxflip.rollout` call
+    that many times, from the state after the steps timed one by one."""
     import jax
     import numpy as np
 
@@ -65,6 +74,10 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -
         substeps.append(int(state.stats.substeps))
     ms = statistics.median(times) * 1e3
     n = scene.n_particles
+    rollout = {}
+    if rollout_rounds:
+        rollout = rollout_times(step, state, scene.params, steps, rollout_rounds)
+        rollout["rollout_particle_steps_per_s"] = n / (rollout["rollout_ms_per_step"] * 1e-3)
     return {
         "dim": dim,
         "grid": "x".join(map(str, scene.config.shape)),
@@ -78,7 +91,32 @@ def run_case(dim: int, resolution: int, steps: int, warmup: int, kernels: str) -
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_growth_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024,
         "alive_after": int(state.n_alive),
+        **rollout,
     }
+
+
+def rollout_times(step, state, params, steps: int, rounds: int) -> dict:
+    """`steps` steps of `step` as one `jaxflip.rollout` call, `rounds` times from `state`:
+    {"rollout_ms_per_step": of the median round, "rollout_compile_s": the first call minus
+    one round}."""
+    import jax
+
+    import jaxflip
+
+    def run():
+        final, _ = jaxflip.rollout(step, state, params, n_steps=steps, every=steps)
+        return jax.block_until_ready(final)
+
+    tick = time.perf_counter()
+    run()
+    first = time.perf_counter() - tick
+    times = []
+    for _ in range(rounds):
+        tick = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - tick)
+    median = statistics.median(times)
+    return {"rollout_ms_per_step": median / steps * 1e3, "rollout_compile_s": first - median}
 
 
 def describe_bandwidth(ceilings: dict) -> str:
@@ -103,13 +141,21 @@ def markdown(rows: list[dict], args, ceilings: dict | None = None) -> str:
 
     head = (
         "| dim | grid | transfer kernels | particles | ms/step (median) | particle-steps/s "
+        "| rollout ms/step | rollout particle-steps/s "
         "| compile s | CG it./projection | substeps | peak RSS MB |\n"
-        "|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
+
+    def rollout(r: dict) -> str:
+        if "rollout_ms_per_step" not in r:
+            return "| not measured | not measured "
+        return f"| {r['rollout_ms_per_step']:.2f} | {r['rollout_particle_steps_per_s']:.3g} "
+
     body = "".join(
         f"| {r['dim']}D | {r['grid']} | {r['transfer_kernels']} | {r['particles']:,} "
         f"| {r['ms_per_step']:.2f} "
-        f"| {r['particle_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['cg_iterations']:.0f} "
+        f"| {r['particle_steps_per_s']:.3g} {rollout(r)}"
+        f"| {r['compile_s']:.1f} | {r['cg_iterations']:.0f} "
         f"| {r['substeps']:.1f} | {r['peak_rss_mb']:.0f} |\n"
         for r in rows
     )
@@ -123,8 +169,13 @@ def markdown(rows: list[dict], args, ceilings: dict | None = None) -> str:
         f"tol {jaxflip.Config.cg_tol:g}), 2^d particles per cell.\n\n"
         + head
         + body
-        + "\nCompile s is the first call minus one step. Peak RSS is the whole process "
-        "(Python, JAX and XLA included), one subprocess per case.\n\n"
+        + "\nms/step: each step one call of the jitted step, blocked on. Rollout: the "
+        f"{args.steps} steps as one `jaxflip.rollout` call (a `lax.scan`, as `jaxflip run` "
+        "advances a frame), ms per step of the median of "
+        f"{getattr(args, 'rollout_rounds', 0)} calls from the same state; it leaves out the "
+        "per-call cost (Python, arguments, outputs, waking the caller) that the first "
+        "column pays every step. Compile s is the first call minus one step. Peak RSS is "
+        "the whole process (Python, JAX and XLA included), one subprocess per case.\n\n"
         + describe_bandwidth(ceilings or {})
     )
 
@@ -170,6 +221,12 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument(
+        "--rollout-rounds",
+        type=int,
+        default=3,
+        help="times the --steps steps are also run as one jaxflip.rollout call (0: not)",
+    )
     parser.add_argument("--out", default=os.path.join(HERE, "results", "benchmark.md"))
     parser.add_argument("--json", action="store_true", help="also print and write JSON")
     parser.add_argument(
@@ -181,6 +238,8 @@ def main(argv=None) -> int:
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: run one case
     parser.add_argument("--bandwidth-case", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.rollout_rounds < 0:
+        parser.error(f"--rollout-rounds must be >= 0 (0: not measured), got {args.rollout_rounds}")
     if args.bandwidth_gib < 0:
         parser.error(f"--bandwidth-gib must be >= 0 (0: not measured), got {args.bandwidth_gib}")
     if args.bandwidth_case:
@@ -188,7 +247,10 @@ def main(argv=None) -> int:
         return 0
     if args.case:
         dim, resolution, kernels = args.case.split(":")
-        print(json.dumps(run_case(int(dim), int(resolution), args.steps, args.warmup, kernels)))
+        row = run_case(
+            int(dim), int(resolution), args.steps, args.warmup, kernels, args.rollout_rounds
+        )
+        print(json.dumps(row))
         return 0
 
     def ceiling(when: str) -> dict:
@@ -202,11 +264,13 @@ def main(argv=None) -> int:
     rows = []
     for size, kernels in ((s, k) for s in args.sizes for k in args.transfer_kernels):
         steps = ("--steps", str(args.steps), "--warmup", str(args.warmup))
+        steps += ("--rollout-rounds", str(args.rollout_rounds))
         row = _child("--case", f"{size}:{kernels}", *steps)
         rows.append(row)
         print(
             f"{row['dim']}D {row['grid']:>10} {kernels:>6}: {row['particles']:>8,} particles "
             f"{row['ms_per_step']:8.2f} ms/step {row['particle_steps_per_s']:10.3g} p-steps/s "
+            f"(rollout {row.get('rollout_ms_per_step', float('nan')):8.2f} ms/step) "
             f"compile {row['compile_s']:5.1f} s  CG {row['cg_iterations']:5.0f}  "
             f"RSS {row['peak_rss_mb']:6.0f} MB",
             flush=True,

@@ -9,6 +9,9 @@ per step) and a PhiFlow FLIP step (`phiflow_flip.py`) on the same grid with the 
 particles, dt, gravity, FLIP ratio, extrapolation depth and CG stopping rule; compiles both
 ahead of time (compile seconds = trace + lower + compile); runs `--warmup` steps of each;
 then times `--steps` steps alternating one jaxflip step and one PhiFlow step (medians).
+Then `--rollout-steps` steps as one call of each (`jaxflip.rollout`, PhiFlow's step under
+`lax.scan`), `--rollout-rounds` calls alternating (`rollout_times`): the throughput of a run
+without the per-call cost that timing steps one by one adds to every step.
 It also reports XLA's peak buffer size of each compiled step, the peak RSS of each
 simulator alone in a child process, CG iterations, the surge front of both after the same
 simulated time, and (for `--grad-sizes`) the time of `jax.grad` over `--grad-steps` steps
@@ -161,8 +164,16 @@ def _front(x, dx: float) -> float:
     return analysis.surge_front(x, None, dx=dx)
 
 
-def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
-    """Forward comparison of one size in this process (see the module docstring)."""
+def run_size(
+    dim: int,
+    resolution: int,
+    steps: int,
+    warmup: int,
+    rollout_steps: int = 10,
+    rollout_rounds: int = 3,
+) -> dict:
+    """Forward comparison of one size in this process (see the module docstring); with
+    `rollout_rounds` > 0 also `rollout_times` of `rollout_steps` steps per call."""
     import jax
     import numpy as np
     import phiflow_flip
@@ -205,6 +216,10 @@ def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
         x, v = jax.block_until_ready(pf(x, v, g))
         pf_times.append(time.perf_counter() - tick)
     pf_iterations.append(phiflow_flip.make_step(config, with_iterations=True)(x, v, g)[2])
+    if rollout_rounds:
+        row.update(
+            rollout_times(jf_step, state, params, pf_fn, (x, v, g), rollout_steps, rollout_rounds)
+        )
     jf_ms = statistics.median(jf_times) * 1e3
     pf_ms = statistics.median(pf_times) * 1e3
     row.update(
@@ -239,6 +254,51 @@ def run_size(dim: int, resolution: int, steps: int, warmup: int) -> dict:
     row["cg_bytes_per_step"] = terms["cg"] + terms["v_cycle"]
     row["working_set_mb"] = terms["working_set"] / 1e6
     return row
+
+
+def rollout_times(jf_step, state, params, pf_step, pf_state, steps: int, rounds: int) -> dict:
+    """`steps` steps of each simulator as one call: `jaxflip.rollout` (a `lax.scan` of the
+    step, as `jaxflip run` advances a frame) and PhiFlow's step under `lax.scan`, timed
+    alternately `rounds` times from the same states.
+
+    Args:
+      jf_step: jaxflip's `StepFn`; state, params: its state and parameters; pf_step:
+        PhiFlow's step function (x, v, gravity) -> (x, v); pf_state: its (x, v, gravity).
+
+    Returns: {"rollout_steps", "jaxflip_rollout_ms", "phiflow_rollout_ms" (ms per step of
+      the median call), "rollout_ratio", "jaxflip_rollout_compile_s",
+      "phiflow_rollout_compile_s" (each first call minus its median call)}.
+    """
+    import jax
+    from jax import lax
+
+    import jaxflip
+
+    def pf_rollout(x, v, gravity):
+        step = lambda c, _: (pf_step(*c, gravity), None)  # noqa: E731
+        return lax.scan(step, (x, v), None, length=steps)[0]
+
+    pf_rollout = jax.jit(pf_rollout)
+    runs = {
+        "jaxflip": lambda: jaxflip.rollout(jf_step, state, params, n_steps=steps, every=steps),
+        "phiflow": lambda: pf_rollout(*pf_state),
+    }
+    first, times = {}, {name: [] for name in runs}
+    for name, run in runs.items():
+        tick = time.perf_counter()
+        jax.block_until_ready(run())
+        first[name] = time.perf_counter() - tick
+    for _ in range(rounds):
+        for name, run in runs.items():
+            tick = time.perf_counter()
+            jax.block_until_ready(run())
+            times[name].append(time.perf_counter() - tick)
+    median = {name: statistics.median(t) for name, t in times.items()}
+    out = {"rollout_steps": steps, "rollout_ratio": median["phiflow"] / median["jaxflip"]}
+    for name in runs:
+        out[f"{name}_rollout_ms"] = median[name] / steps * 1e3
+        out[f"{name}_rollout_compile_s"] = first[name] - median[name]
+    return out
 
 
 def gradient_size(dim: int, resolution: int, n_steps: int, eps: float) -> dict:
@@ -403,6 +463,38 @@ def _disagrees(derivative, central_difference) -> bool:
     return derivative * central_difference < 0 or large > 2 * small
 
 
+def rollout_table(rows, rounds: int) -> list[str]:
+    """The report's lines on the rollouts (`rollout_times`); none where not measured."""
+    measured = [r for r in rows if "rollout_ratio" in r]
+    if not measured:
+        return []
+    lines = [
+        f"## Forward rollout: {measured[0]['rollout_steps']} steps in one call",
+        "",
+        "The same simulation as one call per simulator: `jaxflip.rollout` (a `lax.scan` of "
+        "the step, which is how `jaxflip run` advances a frame) and PhiFlow's step under "
+        f"`lax.scan`, alternating, {rounds} calls each from the states after the timed steps "
+        "above; ms per step of the median call. A call of many steps leaves out the cost "
+        "that timing steps one by one adds to each of them (Python's dispatch, the "
+        "arguments and outputs, waking the caller, the pool's threads going idle between "
+        "calls): tenths of a ms, a large part of jaxflip's smallest steps and a small part "
+        "of PhiFlow's.",
+        "",
+        "| case | jaxflip ms/step | PhiFlow ms/step | jaxflip particle-steps/s "
+        "| PhiFlow particle-steps/s | speed ratio jaxflip ÷ PhiFlow | compile s jaxflip / "
+        "PhiFlow |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in measured:
+        jf, pf = r["jaxflip_rollout_ms"], r["phiflow_rollout_ms"]
+        lines.append(
+            f"| {r['dim']}D {r['grid']} | {jf:.2f} | {pf:.2f} | {r['particles'] / jf * 1e3:.3g} "
+            f"| {r['particles'] / pf * 1e3:.3g} | **{_fmt_ratio(r['rollout_ratio'])}** "
+            f"| {r['jaxflip_rollout_compile_s']:.1f} / {r['phiflow_rollout_compile_s']:.1f} |"
+        )
+    return lines + [""]
+
+
 def markdown(rows, grads, ceiling, kernels_s: float, args, argv) -> str:
     import jax
     import phiflow_flip
@@ -463,6 +555,7 @@ def markdown(rows, grads, ceiling, kernels_s: float, args, argv) -> str:
         "eagerly on a `SolveTape` (first and last timed state), since the count cannot be "
         "returned from its jitted solve.",
         "",
+        *rollout_table(rows, getattr(args, "rollout_rounds", 0)),
         "## Same physics?",
         "",
         "| case | fluid cells at t=0 jaxflip / PhiFlow | simulated s | surge front m "
@@ -633,6 +726,15 @@ def main(argv=None, command=None) -> int:
     )
     parser.add_argument("--steps", type=int, default=20, help="timed steps per simulator")
     parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument(
+        "--rollout-steps", type=int, default=10, help="steps per call of the forward rollouts"
+    )
+    parser.add_argument(
+        "--rollout-rounds",
+        type=int,
+        default=3,
+        help="calls of each simulator's rollout, alternating (0: no rollouts)",
+    )
     parser.add_argument("--grad-steps", type=int, default=20)
     parser.add_argument(
         "--grad-sizes",
@@ -646,6 +748,10 @@ def main(argv=None, command=None) -> int:
     parser.add_argument("--out", default=os.path.join(HERE, "results", "compare_phiflow.md"))
     parser.add_argument("--rss-case", help=argparse.SUPPRESS)  # internal: SIM:DIM:RES
     args = parser.parse_args(argv)
+    if args.rollout_steps < 1:
+        parser.error(f"--rollout-steps must be >= 1, got {args.rollout_steps}")
+    if args.rollout_rounds < 0:
+        parser.error(f"--rollout-rounds must be >= 0 (0: no rollouts), got {args.rollout_rounds}")
     if args.rss_case:
         simulator, dim, resolution = args.rss_case.split(":")
         print(json.dumps(rss_case(simulator, int(dim), int(resolution), args.warmup)))
@@ -666,7 +772,9 @@ def main(argv=None, command=None) -> int:
     for size in args.sizes:
         dim, resolution = map(int, size.split(":"))
         try:
-            row = run_size(dim, resolution, args.steps, args.warmup)
+            row = run_size(
+                dim, resolution, args.steps, args.warmup, args.rollout_steps, args.rollout_rounds
+            )
         except Exception as error:  # report, do not hide, a size that cannot run
             row = {"case": size, "error": f"{type(error).__name__}: {error}"[:300]}
             print(f"{size}: {row['error']}", flush=True)
@@ -681,7 +789,8 @@ def main(argv=None, command=None) -> int:
         print(
             f"{size}: jaxflip {row['jaxflip_ms']:.2f} ms, PhiFlow {row['phiflow_ms']:.2f} ms, "
             f"ratio {row['ratio']:.1f}, CG {row['jaxflip_cg']:.0f}/{row['phiflow_cg']:.0f}, "
-            f"front {row['jaxflip_front']:.3f}/{row['phiflow_front']:.3f}",
+            f"front {row['jaxflip_front']:.3f}/{row['phiflow_front']:.3f}, rollout ratio "
+            f"{row.get('rollout_ratio', float('nan')):.1f}",
             flush=True,
         )
     grads = []

@@ -15,6 +15,12 @@ concurrently, and a loop fusion may itself be split over both), so their times a
 more than the step's wall time; a thunk that shares the cores with another also looks
 slower than it is alone. A while loop's event contains the events of its body's thunks,
 so while loops are listed but left out of the sums.
+
+Each traced call is also marked on the trace (`jax.profiler.TraceAnnotation`), so that its
+wall time can be split into what happens before XLA starts the first thunk (Python, the
+arguments, the hand-over to XLA's executor), the span of the thunks (and within it the
+time no thunk runs on any thread) and what follows the last thunk (waking the caller, the
+output arrays, `block_until_ready`): `call_timeline`.
 Writes experiments/results/trace.md (`--out` to send it elsewhere).
 """
 
@@ -27,6 +33,7 @@ import gzip
 import json
 import os
 import re
+import statistics
 import sys
 import tempfile
 import time
@@ -39,6 +46,7 @@ _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (\(?[a-z0-9]+\[[0-9,]*\
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 # Scopes that are not operators: jit wrappers, loop bodies, lax.cond branches.
 _NOT_OPERATORS = re.compile(r"^(jit\(|while|body|cond|branch_|closed_call|checkpoint)")
+CALL = "trace_step: one step call"  # the annotation around each traced call
 
 
 def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
@@ -69,6 +77,52 @@ def trace_events(directory: str) -> list[dict]:
     return [e for e in events if e.get("ph") == "X"]
 
 
+def call_timeline(events: list[dict], thunk_names) -> dict[str, float]:
+    """Where the wall time of the annotated calls goes: medians over the calls, in ms.
+
+    Args:
+      events: complete trace events ({"name", "ts", "dur"} in us, any thread), with one
+        event named `CALL` around each call; thunk_names: the names of the thunks (the
+        compiled HLO's instructions). While loops are left out: their bodies' thunks are
+        events of their own.
+
+    Returns: {"call", "before", "span", "idle", "after", "thunks"}: the call's wall time;
+      from its start to the first thunk's; from the first thunk's start to the last one's
+      end; the part of that span in which no thunk runs on any thread; from the last
+      thunk's end to the call's; the thunks' summed times (they may overlap).
+    """
+    calls = sorted((e for e in events if e["name"] == CALL), key=lambda e: e["ts"])
+    thunks = sorted(
+        (
+            (e["ts"], e["ts"] + e["dur"])
+            for e in events
+            if e["name"] in thunk_names and not e["name"].startswith("while")
+        ),
+    )
+    columns = collections.defaultdict(list)
+    for call in calls:
+        start, end = call["ts"], call["ts"] + call["dur"]
+        inside = [(a, b) for a, b in thunks if start <= a < end]
+        if not inside:
+            continue
+        busy, (low, high) = 0.0, inside[0]
+        for a, b in inside[1:]:  # the union of the intervals, sorted by start
+            if a > high:
+                busy += high - low
+                low, high = a, b
+            else:
+                high = max(high, b)
+        busy += high - low
+        first, last = inside[0][0], max(b for _, b in inside)
+        columns["call"].append(end - start)
+        columns["before"].append(first - start)
+        columns["span"].append(last - first)
+        columns["idle"].append(last - first - busy)
+        columns["after"].append(end - last)
+        columns["thunks"].append(sum(b - a for a, b in inside))
+    return {key: statistics.median(values) * 1e-3 for key, values in columns.items()}
+
+
 def trace_case(
     dim: int, resolution: int, warm: int, steps: int, max_substeps: int | None = None
 ) -> dict:
@@ -92,11 +146,16 @@ def trace_case(
     compiled = step._jitted.lower(state, params).compile()
     table = hlo_instructions(compiled.as_text())
     n_particles = state.x.shape[0]
+    # Without the Python tracer, which records every Python call and would lengthen the
+    # host's part of each call several times over; XLA's thunks are host-tracer events.
+    options = jax.profiler.ProfileOptions()
+    options.python_tracer_level = 0
     with tempfile.TemporaryDirectory() as directory:
-        with jax.profiler.trace(directory):
+        with jax.profiler.trace(directory, profiler_options=options):
             tick = time.perf_counter()
             for _ in range(steps):
-                state = jax.block_until_ready(step(state, params))
+                with jax.profiler.TraceAnnotation(CALL):
+                    state = jax.block_until_ready(step(state, params))
             wall_ms = (time.perf_counter() - tick) * 1e3 / steps
         events = trace_events(directory)
     thunks = collections.defaultdict(float)
@@ -124,6 +183,7 @@ def trace_case(
         "particles": int(state.n_alive),
         "wall_ms": wall_ms,
         "rows": rows,
+        "timeline": call_timeline(events, table),
     }
 
 
@@ -152,6 +212,16 @@ def markdown(results, argv, top: int) -> str:
             key = (row["operator"], row["kind"], row["place"])
             groups[key][0] += row["ms"]
             groups[key][1] += 1
+        t = r["timeline"]
+        if t:
+            out.append(
+                "Where a call's wall time goes (`call_timeline`, medians over the traced "
+                "calls, ms):\n\n"
+                "| call | before the first thunk | thunks' span | of it, no thunk running "
+                "| after the last thunk | thunks summed |\n|---|---|---|---|---|---|\n"
+                f"| {t['call']:.3f} | {t['before']:.3f} | {t['span']:.3f} | {t['idle']:.3f} "
+                f"| {t['after']:.3f} | {t['thunks']:.3f} |\n"
+            )
         out.append("| operator (named scope) | kind | on | ms | thunks | share |")
         out.append("|---|---|---|---|---|---|")
         for (operator, kind, place), (ms, count) in sorted(groups.items(), key=lambda g: -g[1][0]):

@@ -83,6 +83,37 @@ def test_step_bytes_counts_the_solve_over_the_solved_cells_only():
     assert everything["total"] == pytest.approx(dense["total"])
 
 
+def test_the_forward_rollouts_are_timed_alternately_from_the_same_states():
+    """`compare_phiflow.rollout_times` runs jaxflip's rollout and another simulator's step
+    under a scan (here a stand-in for PhiFlow's: the bench extra is not installed in CI),
+    and `rollout_table` reports ms per step, particle-steps/s and the ratio of each."""
+    import jax.numpy as jnp
+
+    import jaxflip
+
+    scene = jaxflip.scenes.dam_break(dim=2, resolution=16, max_substeps=1)
+    step = jaxflip.make_step(scene.config)
+    calls = []
+
+    def other(x, v, gravity):  # traced once, under the scan
+        calls.append(x.shape)
+        return x + 1e-3 * v, v + 1e-3 * gravity
+
+    state = scene.state
+    pf_state = (state.x, state.v, jnp.asarray(scene.params.gravity))
+    timed = compare_phiflow.rollout_times(step, state, scene.params, other, pf_state, 3, 2)
+    assert calls == [state.x.shape] and timed["rollout_steps"] == 3
+    assert timed["jaxflip_rollout_ms"] > 0 and timed["phiflow_rollout_ms"] > 0
+    ratio = timed["phiflow_rollout_ms"] / timed["jaxflip_rollout_ms"]
+    assert timed["rollout_ratio"] == pytest.approx(ratio)
+    row = {"dim": 2, "grid": "16x16", "particles": 1000, **timed}
+    row.update(jaxflip_rollout_ms=0.5, phiflow_rollout_ms=10.0, rollout_ratio=20.0)
+    lines = compare_phiflow.rollout_table([{"case": "3:8", "error": "failed"}, row], 2)
+    assert lines[0] == "## Forward rollout: 3 steps in one call"
+    assert "| 2D 16x16 | 0.50 | 10.00 | 2e+06 | 1e+05 | **20.0x** |" in "\n".join(lines)
+    assert compare_phiflow.rollout_table([{"case": "3:8", "error": "failed"}], 2) == []
+
+
 def test_a_gradient_disagrees_with_its_central_difference_by_sign_or_a_factor_two():
     assert compare_phiflow._disagrees(0.008247, -0.0008155)  # opposite signs
     assert compare_phiflow._disagrees(-0.003, -0.001)  # a factor 3
@@ -173,6 +204,36 @@ def test_operators_are_read_from_the_named_scopes_of_an_op_name():
     assert trace_step.operator_of("") == ""
 
 
+def test_a_calls_wall_time_is_split_around_its_thunks():
+    """Before the first thunk, the thunks' span and the part of it with no thunk running
+    (overlapping thunks counted once), after the last thunk: medians over the calls. While
+    loops, events that are not thunks and thunks outside every call are left out."""
+    import trace_step
+
+    def event(name, ts, dur):
+        return {"name": name, "ts": ts, "dur": dur}
+
+    call = trace_step.CALL
+    events = [
+        event(call, 0, 100),
+        event("fusion.1", 10, 20),  # 10-30
+        event("ffi_call.2", 20, 20),  # 20-40, overlaps fusion.1
+        event("while.3", 10, 80),  # contains its body's thunks: not counted
+        event("copy.4", 50, 10),  # 50-60
+        event("ThunkExecutor::Execute", 5, 90),  # not a thunk
+        event("fusion.1", 150, 10),  # between the calls
+        event(call, 200, 50),
+        event("fusion.1", 210, 30),
+    ]
+    names = {"fusion.1", "ffi_call.2", "while.3", "copy.4"}
+    timeline = trace_step.call_timeline(events, names)
+    # First call: before 10, span 50 of which 10 idle (40-50), after 40, thunks 50, call 100;
+    # second: 10, 30, 0, 10, 30, 50. Medians, in ms.
+    expected = {"call": 75, "before": 10, "span": 40, "idle": 5, "after": 25, "thunks": 40}
+    assert timeline == pytest.approx({k: v * 1e-3 for k, v in expected.items()})
+    assert trace_step.call_timeline([event(call, 0, 10)], names) == {}
+
+
 def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
     """The traced step's thunks are found in the compiled HLO and attributed to operators:
     the P2G kernel to p2g, the pressure solve to project, the extrapolation's kernel (or,
@@ -188,6 +249,11 @@ def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
     if native.available():
         assert {("p2g", "kernel"), ("project", "kernel")} <= groups
     assert all(row["ms"] >= 0 for row in result["rows"]) and result["wall_ms"] > 0
+    t = result["timeline"]  # every traced call was annotated and ran thunks
+    assert min(t.values()) >= 0 and t["idle"] <= t["span"] and t["thunks"] > 0
+    # The three parts make up each call; the median of two calls is their mean, so they
+    # make up the medians too.
+    assert t["before"] + t["span"] + t["after"] == pytest.approx(t["call"], rel=1e-6)
     # One fixed substep: no while loop around the substep.
     single = trace_step.trace_case(2, 16, warm=1, steps=2, max_substeps=1)
     assert ("(unscoped)", "while") not in {(r["operator"], r["kind"]) for r in single["rows"]}
@@ -196,6 +262,7 @@ def test_the_step_trace_attributes_the_kernels_and_the_fusions(tmp_path):
     assert trace_step.main(argv) == 0
     text = out.read_text()
     assert "## 2D 16x16" in text and f"| extrapolate | {kind} | grid |" in text
+    assert "Where a call's wall time goes" in text
 
 
 def test_ab_kernels_renames_every_ffi_target_of_both_versions(tmp_path):
@@ -274,6 +341,9 @@ def test_the_forward_benchmark_states_the_copy_bandwidth_beside_its_table():
     assert f"{measured['dram_gbs']:.1f} GB/s before the first case" in text
     assert f"{later['dram_gbs']:.1f} GB/s after the last" in text
     assert "not measured" in benchmark.markdown([row], args, {})
+    assert "| 0.50 | 2e+05 | not measured | not measured | 1.0 |" in text  # no rollout timed
+    rolled = dict(row, rollout_ms_per_step=0.25, rollout_particle_steps_per_s=4e5)
+    assert "| 0.50 | 2e+05 | 0.25 | 4e+05 | 1.0 |" in benchmark.markdown([rolled], args, {})
     with pytest.raises(SystemExit):
         benchmark.main(["--bandwidth-gib", "-1", "--sizes", "2:16"])
 
@@ -300,7 +370,12 @@ def test_a_benchmark_row_times_the_step_after_the_kernels_are_ready(monkeypatch)
     calls = []
     available = native.available
     monkeypatch.setattr(native, "available", lambda: calls.append("kernels") or available())
-    row = benchmark.run_case(2, 16, steps=2, warmup=1, kernels="native")
+    row = benchmark.run_case(2, 16, steps=2, warmup=1, kernels="native", rollout_rounds=2)
     assert calls  # before anything was timed: run_case calls it ahead of the first step
     assert row["particles"] > 0 and row["ms_per_step"] > 0 and row["compile_s"] > 0
+    # The same steps as one rollout call: timed, and its throughput is its time's.
+    assert row["rollout_ms_per_step"] > 0 and row["rollout_compile_s"] > 0
+    rate = row["particles"] / (row["rollout_ms_per_step"] * 1e-3)
+    assert row["rollout_particle_steps_per_s"] == pytest.approx(rate)
+    assert "rollout_ms_per_step" not in benchmark.run_case(2, 8, 1, 0, "native", 0)
     assert report.ready_kernels() >= 0
