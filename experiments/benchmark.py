@@ -9,10 +9,10 @@ Each case runs in its own subprocess so its peak memory (max resident set size) 
 Per case: particles, median ms per step over `--steps` steps timed one by one after compiling
 and `--warmup` steps, particle-steps per second, compile seconds (first call; the compiled
 kernels' library is built, or loaded from its cache, before), mean CG iterations per
-projection, peak RSS. Then the same steps as one call of `jaxflip.rollout` (a `lax.scan`, the
-way `jaxflip run` advances a frame), `--rollout-rounds` times from the same state: ms per
-step of the median round, without the per-call cost (Python, the arguments and outputs,
-waking the caller) that timing steps one by one adds to every step.
+projection, peak RSS. Then the same steps as one call of `jaxflip.rollout` (a `lax.scan`,
+the way `jaxflip run` advances a frame), `--rollout-rounds` times from where the timed steps
+began: ms per step of the median round, without the per-call cost (Python, the arguments
+and outputs, waking the caller) that timing steps one by one adds to every step.
 Writes experiments/results/benchmark.md (and .json).
 With several `--transfer-kernels` (`Config.transfer_kernels`) each size runs once per
 kernel, one after the other, so the rows of one size compare like with like.
@@ -47,8 +47,9 @@ def run_case(
 ) -> dict:
     """Benchmark one dam break in this process; returns a row of the table.
 
-    `rollout_rounds` (0: not measured) times `steps` steps as one `jaxflip.rollout` call
-    that many times, from the state after the steps timed one by one."""
+    `rollout_rounds` (0: not measured) times the same `steps` steps as one
+    `jaxflip.rollout` call that many times, from the state the steps timed one by one began
+    from."""
     import jax
     import numpy as np
 
@@ -64,7 +65,7 @@ def run_case(
     compile_s = time.perf_counter() - tick
     for _ in range(warmup):
         state = step(state, scene.params)
-    jax.block_until_ready(state)
+    start = jax.block_until_ready(state)
     times, iterations, substeps = [], [], []
     for _ in range(steps):
         tick = time.perf_counter()
@@ -76,7 +77,8 @@ def run_case(
     n = scene.n_particles
     rollout = {}
     if rollout_rounds:
-        rollout = rollout_times(step, state, scene.params, steps, rollout_rounds)
+        # From where the timed steps began: the same steps, the same substeps.
+        rollout = rollout_times(step, start, scene.params, steps, rollout_rounds)
         rollout["rollout_particle_steps_per_s"] = n / (rollout["rollout_ms_per_step"] * 1e-3)
     return {
         "dim": dim,
@@ -172,9 +174,11 @@ def markdown(rows: list[dict], args, ceilings: dict | None = None) -> str:
         + "\nms/step: each step one call of the jitted step, blocked on. Rollout: the "
         f"{args.steps} steps as one `jaxflip.rollout` call (a `lax.scan`, as `jaxflip run` "
         "advances a frame), ms per step of the median of "
-        f"{getattr(args, 'rollout_rounds', 0)} calls from the same state; it leaves out the "
-        "per-call cost (Python, arguments, outputs, waking the caller) that the first "
-        "column pays every step. Compile s is the first call minus one step. Peak RSS is "
+        f"{getattr(args, 'rollout_rounds', 0)} calls from the state the timed steps began "
+        "from; it leaves out the per-call cost (Python, arguments, outputs, waking the "
+        "caller) that the first column pays every step. On a busy host the two also differ "
+        "the other way: the median of single steps drops the slow ones, a rollout's total "
+        "time keeps them. Compile s is the first call minus one step. Peak RSS is "
         "the whole process (Python, JAX and XLA included), one subprocess per case.\n\n"
         + describe_bandwidth(ceilings or {})
     )

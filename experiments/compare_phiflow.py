@@ -205,6 +205,7 @@ def run_size(
     for _ in range(warmup):
         state = jax.block_until_ready(jf(state, params))
         x, v = jax.block_until_ready(pf(x, v, g))
+    start = state, (x, v, g)  # the rollouts run the first of the timed steps again
     pf_iterations = [phiflow_flip.make_step(config, with_iterations=True)(x, v, g)[2]]
     jf_times, pf_times, jf_iterations = [], [], []
     for _ in range(steps):
@@ -216,10 +217,9 @@ def run_size(
         x, v = jax.block_until_ready(pf(x, v, g))
         pf_times.append(time.perf_counter() - tick)
     pf_iterations.append(phiflow_flip.make_step(config, with_iterations=True)(x, v, g)[2])
+    rollout = rollout_steps, rollout_rounds
     if rollout_rounds:
-        row.update(
-            rollout_times(jf_step, state, params, pf_fn, (x, v, g), rollout_steps, rollout_rounds)
-        )
+        row.update(rollout_times(jf_step, start[0], params, pf_fn, start[1], *rollout))
     jf_ms = statistics.median(jf_times) * 1e3
     pf_ms = statistics.median(pf_times) * 1e3
     row.update(
@@ -473,8 +473,9 @@ def rollout_table(rows, rounds: int) -> list[str]:
         "",
         "The same simulation as one call per simulator: `jaxflip.rollout` (a `lax.scan` of "
         "the step, which is how `jaxflip run` advances a frame) and PhiFlow's step under "
-        f"`lax.scan`, alternating, {rounds} calls each from the states after the timed steps "
-        "above; ms per step of the median call. A call of many steps leaves out the cost "
+        f"`lax.scan`, alternating, {rounds} calls each from the states the timed steps above "
+        "began from (so they run the first of those steps again); ms per step of the median "
+        "call. A call of many steps leaves out the cost "
         "that timing steps one by one adds to each of them (Python's dispatch, the "
         "arguments and outputs, waking the caller, the pool's threads going idle between "
         "calls): tenths of a ms, a large part of jaxflip's smallest steps and a small part "

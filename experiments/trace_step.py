@@ -93,11 +93,9 @@ def call_timeline(events: list[dict], thunk_names) -> dict[str, float]:
     """
     calls = sorted((e for e in events if e["name"] == CALL), key=lambda e: e["ts"])
     thunks = sorted(
-        (
-            (e["ts"], e["ts"] + e["dur"])
-            for e in events
-            if e["name"] in thunk_names and not e["name"].startswith("while")
-        ),
+        (e["ts"], e["ts"] + e["dur"])
+        for e in events
+        if e["name"] in thunk_names and not e["name"].startswith("while")
     )
     columns = collections.defaultdict(list)
     for call in calls:
