@@ -479,7 +479,9 @@ def rollout_table(rows, rounds: int) -> list[str]:
         "that timing steps one by one adds to each of them (Python's dispatch, the "
         "arguments and outputs, waking the caller, the pool's threads going idle between "
         "calls): tenths of a ms, a large part of jaxflip's smallest steps and a small part "
-        "of PhiFlow's.",
+        "of PhiFlow's. At jaxflip's largest sizes a rollout's step has also been faster by "
+        "more than that (`performance.md`, section 49: partly page faults on each call's "
+        "new arrays).",
         "",
         "| case | jaxflip ms/step | PhiFlow ms/step | jaxflip particle-steps/s "
         "| PhiFlow particle-steps/s | speed ratio jaxflip ÷ PhiFlow | compile s jaxflip / "
