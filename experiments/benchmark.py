@@ -36,7 +36,7 @@ import subprocess
 import sys
 import time
 
-from report import bandwidth, host, ready_kernels
+from report import bandwidth, host, ready_kernels, timed_rounds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
@@ -101,23 +101,12 @@ def rollout_times(step, state, params, steps: int, rounds: int) -> dict:
     """`steps` steps of `step` as one `jaxflip.rollout` call, `rounds` times from `state`:
     {"rollout_ms_per_step": of the median round, "rollout_compile_s": the first call minus
     one round}."""
-    import jax
-
     import jaxflip
 
     def run():
-        final, _ = jaxflip.rollout(step, state, params, n_steps=steps, every=steps)
-        return jax.block_until_ready(final)
+        return jaxflip.rollout(step, state, params, n_steps=steps, every=steps)[0]
 
-    tick = time.perf_counter()
-    run()
-    first = time.perf_counter() - tick
-    times = []
-    for _ in range(rounds):
-        tick = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - tick)
-    median = statistics.median(times)
+    first, median = (t["rollout"] for t in timed_rounds({"rollout": run}, rounds))
     return {"rollout_ms_per_step": median / steps * 1e3, "rollout_compile_s": first - median}
 
 

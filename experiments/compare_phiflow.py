@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 
-from report import bandwidth, host, ready_kernels
+from report import bandwidth, host, ready_kernels, timed_rounds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "3:32", "3:64")
@@ -283,17 +283,7 @@ def rollout_times(jf_step, state, params, pf_step, pf_state, steps: int, rounds:
         "jaxflip": lambda: jaxflip.rollout(jf_step, state, params, n_steps=steps, every=steps),
         "phiflow": lambda: pf_rollout(*pf_state),
     }
-    first, times = {}, {name: [] for name in runs}
-    for name, run in runs.items():
-        tick = time.perf_counter()
-        jax.block_until_ready(run())
-        first[name] = time.perf_counter() - tick
-    for _ in range(rounds):
-        for name, run in runs.items():
-            tick = time.perf_counter()
-            jax.block_until_ready(run())
-            times[name].append(time.perf_counter() - tick)
-    median = {name: statistics.median(t) for name, t in times.items()}
+    first, median = timed_rounds(runs, rounds)
     out = {"rollout_steps": steps, "rollout_ratio": median["phiflow"] / median["jaxflip"]}
     for name in runs:
         out[f"{name}_rollout_ms"] = median[name] / steps * 1e3

@@ -1,12 +1,13 @@
 """The one way the experiment scripts publish a report: write it, then print it. Also the
 command line shared by the kernel comparisons (`transfer_kernels.py`, `multigrid_kernel.py`),
-the compiled kernels made ready before a benchmark times anything, the host's name and its
-copy bandwidth for the reports' headers."""
+the compiled kernels made ready before a benchmark times anything, whole calls timed in
+alternating rounds, the host's name and its copy bandwidth for the reports' headers."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 
@@ -26,6 +27,26 @@ def ready_kernels() -> float:
     tick = time.perf_counter()
     native.available()
     return time.perf_counter() - tick
+
+
+def timed_rounds(runs: dict, rounds: int) -> tuple[dict, dict]:
+    """Each of `runs` (name -> a function of no arguments returning JAX arrays) called once,
+    which compiles it, then `rounds` (>= 1) rounds calling each in turn, blocked on: so on a
+    shared host every run sees the same load. Returns ({name: seconds of the first call},
+    {name: median seconds of the rounds})."""
+    import jax
+
+    first, times = {}, {name: [] for name in runs}
+    for name, run in runs.items():
+        tick = time.perf_counter()
+        jax.block_until_ready(run())
+        first[name] = time.perf_counter() - tick
+    for _ in range(rounds):
+        for name, run in runs.items():
+            tick = time.perf_counter()
+            jax.block_until_ready(run())
+            times[name].append(time.perf_counter() - tick)
+    return first, {name: statistics.median(t) for name, t in times.items()}
 
 
 def bandwidth(size_bytes: int = 2**30, repeats: int = 5) -> dict:
