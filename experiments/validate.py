@@ -1,7 +1,7 @@
 """Validation report: jaxflip against experiment, theory and its own invariants.
 
-    python experiments/validate.py                 # full report, ~5 min on 2 cores
-    python experiments/validate.py --quick         # coarse grids, short runs, ~1-2 min
+    python experiments/validate.py                 # full report, 2D and 3D, ~12 min on 2 cores
+    python experiments/validate.py --quick         # coarse grids, short runs, ~3 min
     python experiments/validate.py --only dam_break standing_wave --out /tmp/v
 
 Checks, each with a pass/fail threshold written into the report:
@@ -16,8 +16,13 @@ Checks, each with a pass/fail threshold written into the report:
   (omega^2 = g k tanh(k h)), binary vs ghost-fluid free surface, FLIP / PIC / APIC, with
   the fitted damping and the energy left after four periods (FLIP vs PIC energy decay).
 
-Writes `validation.md`, `validation.json` and `validation_*.png` into `--out`
-(default experiments/results).
+Each check runs in 2D and in 3D (`--dims`, default both): the 3D dam break and standing
+wave are the 2D problems in a box a few cells deep (the column, and the wave, uniform
+across it), so their numbers can be read against the 2D ones; the 3D tank is a cube and
+the 3D slosh a column in the corner of a cube.
+
+Writes `validation.md`, `validation.json` and `validation_*.png` (`validation_*_3d.png` for
+3D) into `--out` (default experiments/results).
 """
 
 from __future__ import annotations
@@ -45,6 +50,30 @@ DIVERGENCE = 1e-4  # max |div u| dx after projection / sqrt(g H)
 FREQUENCY_ERROR = 0.05  # |omega / omega_linear - 1|
 DAMPING_RATIO = 0.01  # fitted zeta = gamma / omega (amplitude loses 6 % per period)
 ENERGY_LEFT = 0.5  # wave energy left after four periods, fraction
+
+
+def _suffix(dim: int) -> str:
+    """File-name suffix of a check's plot: none in 2D (the report's first names), _3d in 3D."""
+    return "" if dim == 2 else f"_{dim}d"
+
+
+def _grid_name(resolution: int, dim: int) -> str:
+    return f"{resolution}{'²' if dim == 2 else '³'}"
+
+
+def dam_break_box(a: float, cells: int, dim: int) -> tuple[tuple, tuple]:
+    """(domain_size, column_size) [m] of the Martin & Moyce case with `cells` per column
+    width a: a box 6a long and 2.5a high, the column a wide and 2a high in its origin
+    corner; in 3D the box is a/2 deep (at least 4 cells) and the column spans that depth."""
+    if dim == 2:
+        return (6 * a, 2.5 * a), (a, 2 * a)
+    depth = max(0.5 * a, 4 * a / cells)
+    return (6 * a, 2.5 * a, depth), (a, 2 * a, depth)
+
+
+def wave_box_depth(resolution: int) -> float:
+    """Depth [m] across z of the 3D standing wave's 1 m box: 1/8 m, at least 4 cells."""
+    return max(0.125, 4.0 / resolution)
 
 
 def _pyplot():
@@ -145,8 +174,9 @@ def simulate(scene, n_steps: int, every: int, measure) -> tuple[dict, dict]:
     return series, totals
 
 
-def check_dam_break(sizes, out_dir) -> dict:
-    """Surge front against Martin & Moyce (1952), n^2 = 2."""
+def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
+    """Surge front against Martin & Moyce (1952), n^2 = 2 (3D: the same column across a
+    box a/2 deep, `dam_break_box`)."""
     import numpy as np
 
     import jaxflip
@@ -159,11 +189,12 @@ def check_dam_break(sizes, out_dir) -> dict:
     t_fig, z_fig = load_martin_moyce("fig3")
     runs = []
     for cells in sizes:
+        domain_size, column_size = dam_break_box(a, cells, dim)
         scene = jaxflip.scenes.dam_break(
-            dim=2,
+            dim=dim,
             resolution=6 * cells,
-            domain_size=(6 * a, 2.5 * a),
-            column_size=(a, 2 * a),
+            domain_size=domain_size,
+            column_size=column_size,
         )
         dx = scene.config.dx
         n_steps = math.ceil(t_end / scene.config.dt)
@@ -189,7 +220,7 @@ def check_dam_break(sizes, out_dir) -> dict:
             }
         )
         print(
-            f"dam_break a/dx={cells}: mean |err| {errors['mean_abs']:.1%}, max "
+            f"dam_break {dim}D a/dx={cells}: mean |err| {errors['mean_abs']:.1%}, max "
             f"{errors['max_abs']:.1%}, best shift dT={shift:.2f} -> {shifted:.1%} "
             f"({totals['wall_s']:.0f} s)",
             flush=True,
@@ -204,17 +235,25 @@ def check_dam_break(sizes, out_dir) -> dict:
     ax.set_xlabel("T = t sqrt(2g/a)")
     ax.set_ylabel("Z = x / a (surge front)")
     ax.set_xlim(0, 3.6)
+    ax.set_title(f"dam break, {dim}D")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "validation_dam_break.png"), dpi=120)
+    fig.savefig(os.path.join(out_dir, f"validation_dam_break{_suffix(dim)}.png"), dpi=120)
     plt.close(fig)
-    return {"a": a, "runs": runs, "T_exp": t_exp.tolist(), "Z_exp": z_exp.tolist()}
+    return {
+        "dim": dim,
+        "a": a,
+        "runs": runs,
+        "T_exp": t_exp.tolist(),
+        "Z_exp": z_exp.tolist(),
+    }
 
 
-def check_tank(resolution: int, seconds: float, out_dir) -> dict:
-    """Tanks at rest: particle speeds relative to sqrt(g H), for a fill height on a cell
-    boundary and two that cut the top cells, binary and ghost-fluid surfaces."""
+def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
+    """Tanks at rest (a 1 m square or cube): particle speeds relative to sqrt(g H), for a
+    fill height on a cell boundary and two that cut the top cells, binary and ghost-fluid
+    surfaces."""
     import numpy as np
 
     import jaxflip
@@ -226,7 +265,7 @@ def check_tank(resolution: int, seconds: float, out_dir) -> dict:
         depth = 0.5 + fraction * dx
         for surface in ("binary", "ghost"):
             scene = jaxflip.scenes.tank(
-                dim=2, resolution=resolution, fill_height=depth, free_surface=surface
+                dim=dim, resolution=resolution, fill_height=depth, free_surface=surface
             )
             n_steps = math.ceil(seconds / scene.config.dt)
 
@@ -252,7 +291,7 @@ def check_tank(resolution: int, seconds: float, out_dir) -> dict:
             run["pass"] = run["rms"] <= TANK_RMS and run["max"] <= TANK_MAX
             runs.append(run)
             print(
-                f"tank {resolution} depth {depth:.4f} {surface}: rms {run['rms']:.2e}, max "
+                f"tank {dim}D {resolution} depth {depth:.4f} {surface}: rms {run['rms']:.2e}, max "
                 f"{run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
                 flush=True,
             )
@@ -272,17 +311,18 @@ def check_tank(resolution: int, seconds: float, out_dir) -> dict:
     ax.axhline(TANK_MAX, color="k", ls=":", lw=1, label="threshold (max)")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("max particle speed / sqrt(g H)")
-    ax.set_title(f"tank at rest, {resolution}^2")
+    ax.set_title(f"tank at rest, {_grid_name(resolution, dim)}")
     ax.legend(fontsize=7, ncol=2, loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "validation_tank.png"), dpi=120)
+    fig.savefig(os.path.join(out_dir, f"validation_tank{_suffix(dim)}.png"), dpi=120)
     plt.close(fig)
-    return {"resolution": resolution, "seconds": seconds, "runs": runs}
+    return {"dim": dim, "resolution": resolution, "seconds": seconds, "runs": runs}
 
 
-def check_volume(resolution: int, seconds: float, out_dir) -> dict:
-    """A long sloshing dam break: particle count, occupied-cell volume, divergence."""
+def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
+    """A long sloshing dam break (the default column in the corner of a 1 m square or
+    cube): particle count, occupied-cell volume, divergence."""
     import numpy as np
 
     import jaxflip
@@ -296,7 +336,7 @@ def check_volume(resolution: int, seconds: float, out_dir) -> dict:
     height = 0.6
     scale = math.sqrt(G * height)
     for name, options in variants.items():
-        scene = jaxflip.scenes.dam_break(dim=2, resolution=resolution, **options)
+        scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, **options)
         n_steps = math.ceil(seconds / scene.config.dt)
 
         def measure(state, config=scene.config):
@@ -325,7 +365,7 @@ def check_volume(resolution: int, seconds: float, out_dir) -> dict:
             run["particles_pass"] = -run["particles_end"] <= PARTICLE_LOSS
         runs[name] = run
         print(
-            f"volume [{name}]: end {run['volume_end']:+.1%} (min {run['volume_min']:+.1%}), "
+            f"volume {dim}D [{name}]: end {run['volume_end']:+.1%} (min {run['volume_min']:+.1%}), "
             f"particles {run['particles_end']:+.2%}, div {run['divergence_rel']:.1e} "
             f"({totals['wall_s']:.0f} s)",
             flush=True,
@@ -345,15 +385,27 @@ def check_volume(resolution: int, seconds: float, out_dir) -> dict:
         ax.grid(alpha=0.3)
     axes[0].axhspan(-100 * VOLUME_DRIFT, 100 * VOLUME_DRIFT, color="g", alpha=0.08)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"sloshing dam break, {resolution}^2, {seconds:g} s")
+    fig.suptitle(f"sloshing dam break, {_grid_name(resolution, dim)}, {seconds:g} s")
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "validation_volume.png"), dpi=120)
+    fig.savefig(os.path.join(out_dir, f"validation_volume{_suffix(dim)}.png"), dpi=120)
     plt.close(fig)
-    return {"resolution": resolution, "seconds": seconds, "height": height, "runs": runs}
+    return {
+        "dim": dim,
+        "resolution": resolution,
+        "seconds": seconds,
+        "height": height,
+        "runs": runs,
+    }
 
 
-def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> dict:
-    """Standing-wave frequency and damping against linear theory; FLIP vs PIC vs APIC."""
+def check_standing_wave(
+    resolutions, periods: float, out_dir, fine_variants, dim: int = 2, coarse_variants=None
+) -> dict:
+    """Standing-wave frequency and damping against linear theory; FLIP vs PIC vs APIC.
+
+    At the first of `resolutions` every (transfer, surface) pair runs, or those in
+    `coarse_variants` when given; at the others those in `fine_variants`. In 3D the box is
+    1 m x 1 m x `wave_box_depth` and the wave uniform across its depth."""
     import numpy as np
 
     import jaxflip
@@ -371,11 +423,14 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
     for resolution in resolutions:
         for surface in ("binary", "ghost"):
             for name, options in variants.items():
-                if resolution != resolutions[0] and (name, surface) not in fine_variants:
+                wanted = fine_variants if resolution != resolutions[0] else coarse_variants
+                if wanted is not None and (name, surface) not in wanted:
                     continue
+                box = (length, 1.0) if dim == 2 else (length, 1.0, wave_box_depth(resolution))
                 scene = jaxflip.scenes.standing_wave(
-                    dim=2,
+                    dim=dim,
                     resolution=resolution,
+                    domain_size=box,
                     depth=depth,
                     amplitude=amplitude,
                     free_surface=surface,
@@ -403,6 +458,7 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
                 last = kinetic[t >= t[-1] - period].mean()
                 energy_left = math.exp(-2 * fit.damping * 4 * period)
                 run = {
+                    "dim": dim,
                     "resolution": resolution,
                     "surface": surface,
                     "transfer": name,
@@ -424,7 +480,7 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
                 run["energy_pass"] = energy_left >= ENERGY_LEFT
                 runs.append(run)
                 print(
-                    f"standing_wave {resolution} {surface:6} {name:4}: omega "
+                    f"standing_wave {dim}D {resolution} {surface:6} {name:4}: omega "
                     f"{run['omega_error']:+.1%}, zeta {run['damping_ratio']:.4f}, energy "
                     f"left {energy_left:.2f} ({totals['wall_s']:.0f} s)",
                     flush=True,
@@ -463,11 +519,15 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
     axes[1].set_ylabel("kinetic energy / mass [J/kg]")
     axes[1].legend(fontsize=8)
     axes[1].grid(alpha=0.3)
-    fig.suptitle(f"standing wave, {resolutions[0]}^2, depth {depth} m, amplitude {amplitude} m")
+    fig.suptitle(
+        f"standing wave, {dim}D, {resolutions[0]} cells across, depth {depth} m, amplitude "
+        f"{amplitude} m"
+    )
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "validation_standing_wave.png"), dpi=120)
+    fig.savefig(os.path.join(out_dir, f"validation_standing_wave{_suffix(dim)}.png"), dpi=120)
     plt.close(fig)
     return {
+        "dim": dim,
         "depth": depth,
         "amplitude": amplitude,
         "omega_linear": omega_lin,
@@ -479,6 +539,322 @@ def check_standing_wave(resolutions, periods: float, out_dir, fine_variants) -> 
 
 def _verdict(ok: bool) -> str:
     return "**pass**" if ok else "**FAIL**"
+
+
+def _by_dim(results: dict, check: str) -> list[dict]:
+    """The check's results present, 2D first: `results[check]` (2D), `results[check_3d]`."""
+    return [results[key] for key in (check, f"{check}_3d") if key in results]
+
+
+def _dam_break_markdown(r: dict) -> tuple[list, list]:
+    dim = r["dim"]
+    summary = [
+        (
+            f"dam break front vs Martin & Moyce, {dim}D, a = {run['cells_per_a']} cells",
+            f"mean {run['mean_abs']:.1%} (max {run['max_abs']:.1%}, front "
+            f"{'ahead' if run['mean_signed'] > 0 else 'behind'})",
+            f"mean ≤ {FRONT_MEAN_ERROR:.0%}",
+            run["pass"],
+        )
+        for run in r["runs"]
+    ]
+    if dim == 2:
+        geometry = (
+            f"A 2D column a = {r['a']} m wide and 2a high (n² = 2, the experiment's 2¼ in "
+            "column) in the origin corner of a closed box 6a long and 2.5a high (the front "
+            "stays clear of the far wall: Z < 5 for T < 3.6)."
+        )
+    else:
+        geometry = (
+            "The same column in 3D: a box 6a long, 2.5a high and a/2 deep (at least 4 "
+            "cells), the column across its whole depth, so the flow is the 2D one computed "
+            "by the 3D solver (walls front and back); its numbers can be read against the "
+            "2D rows at the same a / dx."
+        )
+    details = [
+        f"### {dim}D",
+        "",
+        f"![dam break {dim}D](validation_dam_break{_suffix(dim)}.png)",
+        "",
+        geometry,
+        "",
+        "| a / dx | grid | particles | mean abs. error | max abs. error | mean signed "
+        "| best delay ΔT, error after it | max div·dx / sqrt(g·2a) | run s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in r["runs"]:
+        details.append(
+            f"| {run['cells_per_a']} | {run['grid']} | {run['particles']:,} "
+            f"| {run['mean_abs']:.1%} | {run['max_abs']:.1%} | {run['mean_signed']:+.1%} "
+            f"| {run['best_shift_T']:.2f}, {run['shifted_mean_abs']:.1%} "
+            f"| {run['max_divergence'] / math.sqrt(G * 2 * r['a']):.1e} "
+            f"| {run['wall_s']:.0f} |"
+        )
+    details += [
+        "",
+        "| T (experiment) | Z experiment | "
+        + " | ".join(f"Z, a = {run['cells_per_a']} cells" for run in r["runs"])
+        + " |",
+        "|---|---|" + "---|" * len(r["runs"]),
+    ]
+    for i, (t, z) in enumerate(zip(r["T_exp"], r["Z_exp"])):
+        details.append(
+            f"| {t:.2f} | {z:.2f} | "
+            + " | ".join(f"{run['z_at_exp'][i]:.2f}" for run in r["runs"])
+            + " |"
+        )
+    return summary, details + [""]
+
+
+def _tank_markdown(r: dict) -> tuple[list, list]:
+    dim = r["dim"]
+    summary = [
+        (
+            f"tank at rest, {dim}D, H = 0.5 m + {run['top_cell_fraction']:.1f} dx, "
+            f"{run['surface']}: spurious speed",
+            f"RMS {run['rms']:.1e}, max {run['max']:.1e} × sqrt(gH)",
+            f"RMS ≤ {TANK_RMS:.0e}, max ≤ {TANK_MAX:.0e}",
+            run["pass"],
+        )
+        for run in r["runs"]
+    ]
+    box = "square" if dim == 2 else "cube"
+    seeding = "2×2" if dim == 2 else "2×2×2"
+    details = [
+        f"### {dim}D",
+        "",
+        f"![tank {dim}D](validation_tank{_suffix(dim)}.png)",
+        "",
+        f"`scenes.tank(dim={dim}, resolution={r['resolution']}, fill_height=H)` in a 1 m "
+        f"{box}, {r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top "
+        f"row of cells at 0.3 and 0.6 of a cell (the jittered {seeding} seeding then leaves "
+        "some or none of the top cells empty), with both free surfaces. Largest RMS and "
+        "largest maximum particle speed over the second half of the run, relative to "
+        "sqrt(g H) ≈ 2.2 m/s.",
+        "",
+        "| H | free surface | particles | RMS speed | max speed | max incl. start-up | run s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in r["runs"]:
+        details.append(
+            f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['surface']} "
+            f"| {run['particles']:,} | {run['rms']:.1e} | {run['max']:.1e} "
+            f"| {run['max_all']:.1e} | {run['wall_s']:.0f} |"
+        )
+    return summary, details + [""]
+
+
+def _volume_markdown(r: dict) -> tuple[list, list]:
+    dim = r["dim"]
+    summary = []
+    for name, run in r["runs"].items():
+        label = f"{dim}D, {name}"
+        summary.append(
+            (
+                f"volume after {r['seconds']:g} s sloshing [{label}]",
+                f"{run['volume_end']:+.1%} (range {run['volume_min']:+.1%} … "
+                f"{run['volume_max']:+.1%})",
+                f"\\|change\\| ≤ {VOLUME_DRIFT:.0%}",
+                run["volume_pass"],
+            )
+        )
+        if "particles_pass" in run:
+            summary.append(
+                (
+                    f"particles kept [{label}]",
+                    f"{run['particles_end']:+.2%}",
+                    f"loss ≤ {PARTICLE_LOSS:.1%}",
+                    run["particles_pass"],
+                )
+            )
+        summary.append(
+            (
+                f"divergence after projection [{label}]",
+                f"{run['divergence_rel']:.1e} × sqrt(gH)",
+                f"≤ {DIVERGENCE:.0e}",
+                run["divergence_pass"],
+            )
+        )
+    column = "0.4 × 0.6 m in a 1 m square" if dim == 2 else "0.4 × 0.6 × 0.4 m in a 1 m cube"
+    details = [
+        f"### {dim}D",
+        "",
+        f"![volume {dim}D](validation_volume{_suffix(dim)}.png)",
+        "",
+        f"`scenes.dam_break(dim={dim}, resolution={r['resolution']})` (column {column}), "
+        f"{r['seconds']:g} s of sloshing. Volume: cells holding at least one particle, "
+        "relative to t = 0 (`analysis.occupied_cells`). Divergence: the solver's own "
+        "`stats.divergence` (max over fluid cells of |div u − target|·dx after the "
+        "projection), the largest of any step, relative to sqrt(g H) = "
+        f"{math.sqrt(G * r['height']):.2f} m/s (H = column height).",
+        "",
+        "| run | grid | particles | volume at end | volume min / max | particles at end "
+        "| max div·dx / sqrt(gH) | max CG iterations | max CG residual | run s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, run in r["runs"].items():
+        details.append(
+            f"| {name} | {run['grid']} | {run['particles']:,} | {run['volume_end']:+.1%} "
+            f"| {run['volume_min']:+.1%} / {run['volume_max']:+.1%} "
+            f"| {run['particles_end']:+.2%} | {run['divergence_rel']:.1e} "
+            f"| {run['max_cg_iterations']} | {run['max_cg_residual']:.1e} "
+            f"| {run['wall_s']:.0f} |"
+        )
+    if dim == 3:
+        details += [
+            "",
+            "A cell holding one spray particle counts as a full one, and in 3D the splash "
+            "spreads over many such cells: the count rises by a quarter or more while the "
+            "column collapses, and on a coarse grid it swings by several per cent within a "
+            "second as the liquid sloshes. The end value is one reading of that curve; the "
+            "plot shows its trend.",
+        ]
+    return summary, details + [""]
+
+
+def _standing_wave_markdown(r: dict) -> tuple[list, list]:
+    dim = r["dim"]
+    summary = []
+    for run in r["runs"]:
+        label = f"{run['transfer']}, {run['surface']}, {run['grid']}"
+        summary.append(
+            (
+                f"standing-wave frequency [{label}]",
+                f"{run['omega_error']:+.1%}",
+                f"\\|error\\| ≤ {FREQUENCY_ERROR:.0%}",
+                run["frequency_pass"],
+            )
+        )
+        summary.append(
+            (
+                f"standing-wave damping ratio [{label}]",
+                f"{run['damping_ratio']:.4f}",
+                f"≤ {DAMPING_RATIO}",
+                run["damping_pass"],
+            )
+        )
+        if run["surface"] == "ghost":
+            summary.append(
+                (
+                    f"wave energy after 4 periods [{label}]",
+                    f"{run['energy_left_4_periods']:.0%}",
+                    f"≥ {ENERGY_LEFT:.0%}",
+                    run["energy_pass"],
+                )
+            )
+    if dim == 2:
+        box = "in a 1 m square"
+    else:
+        box = (
+            "in a 3D box 1 m × 1 m and 1/8 m (at least 4 cells) deep, the surface uniform "
+            "across the depth: the 2D wave computed by the 3D solver, to be read against "
+            "the 2D rows at the same grid width"
+        )
+    details = [
+        f"### {dim}D",
+        "",
+        f"![standing wave {dim}D](validation_standing_wave{_suffix(dim)}.png)",
+        "",
+        f"`scenes.standing_wave(dim={dim}, depth={r['depth']}, amplitude={r['amplitude']}, "
+        f"mode=1)` {box}.",
+        "",
+        "| transfer | free surface | grid | ω error | damping ratio ζ | energy left after "
+        "4 periods | KE last / first period | fit RMS residual / A | run s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in r["runs"]:
+        details.append(
+            f"| {run['transfer']} | {run['surface']} | {run['grid']} "
+            f"| {run['omega_error']:+.2%} | {run['damping_ratio']:.4f} "
+            f"| {run['energy_left_4_periods']:.0%} | {run['kinetic_last_over_first']:.2f} "
+            f"| {run['fit_rms'] / r['amplitude']:.3f} | {run['wall_s']:.0f} |"
+        )
+    return summary, details + [""]
+
+
+def _dam_break_intro(r: dict) -> list:
+    return [
+        "## Dam break: surge front against Martin & Moyce (1952)",
+        "",
+        "Front: `jaxflip.analysis.surge_front` — the leading edge of the liquid in the "
+        "two cells above the floor, walking out from the column in dx bins and stopping "
+        "at the first gap of more than one bin, so detached particles do not count. "
+        "Simulated Z(T) is interpolated at the 15 tabulated experimental times "
+        "(T = 0.41 … 3.33).",
+        "",
+        "Experimental data: J. C. Martin and W. J. Moyce (1952), *Part IV. An "
+        "experimental study of the collapse of liquid columns on a rigid horizontal "
+        "plane*, Phil. Trans. R. Soc. Lond. A 244(882), 312–324, "
+        "doi:10.1098/rsta.1952.0006; Table 2 (n² = 2, a = 2¼ in). **The points were "
+        "transcribed**, not read from the paper here: the Table 2 values as reproduced "
+        "in open CFD post-processing scripts, cross-checked against a digitisation of "
+        "the paper's Fig. 3 (PySPH, `examples/db_exp_data.py`); the two agree to ~2 % "
+        "(both are in `experiments/data/martin_moyce_1952.csv` and on the plot).",
+        "",
+    ]
+
+
+def _standing_wave_intro(r: dict) -> list:
+    return [
+        "## Standing wave: frequency, damping, FLIP vs PIC energy decay",
+        "",
+        f"Depth {r['depth']} m, amplitude {r['amplitude']} m, mode 1 across 1 m: linear "
+        f"theory ω² = g k tanh(k h), k = π/L, gives ω = {r['omega_linear']:.4f} rad/s "
+        f"(period {r['period']:.3f} s; kA = {math.pi * r['amplitude']:.3f}, so nonlinear "
+        f"corrections are ~0.4 %), run for {r['periods']:g} periods. The mode amplitude "
+        "a(t) = (2h/N) Σ cos(k x_p) (`analysis.mode_amplitude`, every particle "
+        "contributes) is fitted with A e^(−γt) cos(ωt + φ) + c "
+        "(`analysis.fit_damped_cosine`). Damping ratio ζ = γ/ω; wave energy left after "
+        "four periods e^(−2γ·4T) (energy ∝ amplitude²); kinetic energy averaged over the "
+        "last period divided by that over the first is shown as a cross-check (it "
+        "includes FLIP's particle noise, which does not decay).",
+        "",
+    ]
+
+
+# Each report section: the check, its heading and introduction (from its first result),
+# the rows and text of one dimension's result, and the threshold stated after them.
+SECTIONS = (
+    (
+        "dam_break",
+        _dam_break_intro,
+        _dam_break_markdown,
+        f"Threshold: mean absolute relative error ≤ {FRONT_MEAN_ERROR:.0%} over the "
+        "tabulated points, for each resolution. The simulated front runs ahead of the "
+        "experiment; an inviscid, free-slip solver is expected to, since the experiment's "
+        "front is slowed by floor friction and by the time the retaining plate took to "
+        "clear. The best single delay ΔT is reported for information only — it is not used "
+        "for the verdict.",
+    ),
+    (
+        "tank",
+        lambda r: ["## Tank at rest", ""],
+        _tank_markdown,
+        f"Threshold: RMS ≤ {TANK_RMS:.0e} and max ≤ {TANK_MAX:.0e} of sqrt(g H) — water at "
+        "rest must look at rest (about 2 mm/s RMS, 2 cm/s for the worst particle at this "
+        "depth).",
+    ),
+    (
+        "volume",
+        lambda r: ["## Volume and divergence over a long sloshing run", ""],
+        _volume_markdown,
+        f"Thresholds: occupied volume within ±{VOLUME_DRIFT:.0%} of the start at the end of "
+        "the run (a liquid must not visibly shrink); without reseeding no more than "
+        f"{PARTICLE_LOSS:.1%} of the particles lost; divergence ≤ {DIVERGENCE:.0e} × "
+        "sqrt(gH), about a hundred times the scale the CG tolerance (1e-6, relative) allows "
+        "in float32. With reseeding the particle count changes by design.",
+    ),
+    (
+        "standing_wave",
+        _standing_wave_intro,
+        _standing_wave_markdown,
+        f"Thresholds: frequency within {FREQUENCY_ERROR:.0%} of linear theory; damping "
+        f"ratio ≤ {DAMPING_RATIO} (the physical damping of a water wave this size is "
+        f"~1e-5: all of it is numerical); at least {ENERGY_LEFT:.0%} of the wave energy left "
+        "after four periods. PIC is expected to fail the damping and energy checks (that is "
+        "what FLIP is for); it is held to the same thresholds.",
+    ),
+)
 
 
 def markdown(results: dict, args, wall_s: float) -> str:
@@ -507,245 +883,16 @@ def markdown(results: dict, args, wall_s: float) -> str:
     ]
     summary = []
     details = []
-    if "dam_break" in results:
-        r = results["dam_break"]
-        for run in r["runs"]:
-            summary.append(
-                (
-                    f"dam break front vs Martin & Moyce, a = {run['cells_per_a']} cells",
-                    f"mean {run['mean_abs']:.1%} (max {run['max_abs']:.1%}, front "
-                    f"{'ahead' if run['mean_signed'] > 0 else 'behind'})",
-                    f"mean ≤ {FRONT_MEAN_ERROR:.0%}",
-                    run["pass"],
-                )
-            )
-        details += [
-            "## Dam break: surge front against Martin & Moyce (1952)",
-            "",
-            "![dam break](validation_dam_break.png)",
-            "",
-            f"A 2D column a = {r['a']} m wide and 2a high (n² = 2, the experiment's 2¼ in "
-            "column) in the origin corner of a closed box 6a long and 2.5a high (the front "
-            "stays clear of the far wall: Z < 5 for T < 3.6). Front: "
-            "`jaxflip.analysis.surge_front` — the leading edge of the liquid in the two "
-            "cells above the floor, walking out from the column in dx bins and stopping at "
-            "the first gap of more than one bin, so detached particles do not count. "
-            "Simulated Z(T) is interpolated at the 15 tabulated experimental times "
-            "(T = 0.41 … 3.33).",
-            "",
-            "Experimental data: J. C. Martin and W. J. Moyce (1952), *Part IV. An "
-            "experimental study of the collapse of liquid columns on a rigid horizontal "
-            "plane*, Phil. Trans. R. Soc. Lond. A 244(882), 312–324, "
-            "doi:10.1098/rsta.1952.0006; Table 2 (n² = 2, a = 2¼ in). **The points were "
-            "transcribed**, not read from the paper here: the Table 2 values as reproduced "
-            "in open CFD post-processing scripts, cross-checked against a digitisation of "
-            "the paper's Fig. 3 (PySPH, `examples/db_exp_data.py`); the two agree to ~2 % "
-            "(both are in `experiments/data/martin_moyce_1952.csv` and on the plot).",
-            "",
-            "| a / dx | grid | particles | mean abs. error | max abs. error | mean signed "
-            "| best delay ΔT, error after it | max div·dx / sqrt(g·2a) | run s |",
-            "|---|---|---|---|---|---|---|---|---|",
-        ]
-        for run in r["runs"]:
-            details.append(
-                f"| {run['cells_per_a']} | {run['grid']} | {run['particles']:,} "
-                f"| {run['mean_abs']:.1%} | {run['max_abs']:.1%} | {run['mean_signed']:+.1%} "
-                f"| {run['best_shift_T']:.2f}, {run['shifted_mean_abs']:.1%} "
-                f"| {run['max_divergence'] / math.sqrt(G * 2 * r['a']):.1e} "
-                f"| {run['wall_s']:.0f} |"
-            )
-        details += [
-            "",
-            "| T (experiment) | Z experiment | "
-            + " | ".join(f"Z, a = {run['cells_per_a']} cells" for run in r["runs"])
-            + " |",
-            "|---|---|" + "---|" * len(r["runs"]),
-        ]
-        for i, (t, z) in enumerate(zip(r["T_exp"], r["Z_exp"])):
-            details.append(
-                f"| {t:.2f} | {z:.2f} | "
-                + " | ".join(f"{run['z_at_exp'][i]:.2f}" for run in r["runs"])
-                + " |"
-            )
-        details += [
-            "",
-            f"Threshold: mean absolute relative error ≤ {FRONT_MEAN_ERROR:.0%} over the "
-            "tabulated points, for each resolution. The "
-            "simulated front runs ahead of the experiment; an inviscid, free-slip solver is "
-            "expected to, since the experiment's front is slowed by floor friction and by "
-            "the time the retaining plate took to clear. The best single delay ΔT is "
-            "reported for information only — it is not used for the verdict.",
-            "",
-        ]
-    if "tank" in results:
-        r = results["tank"]
-        for run in r["runs"]:
-            summary.append(
-                (
-                    f"tank at rest, H = 0.5 m + {run['top_cell_fraction']:.1f} dx, "
-                    f"{run['surface']}: spurious speed",
-                    f"RMS {run['rms']:.1e}, max {run['max']:.1e} × sqrt(gH)",
-                    f"RMS ≤ {TANK_RMS:.0e}, max ≤ {TANK_MAX:.0e}",
-                    run["pass"],
-                )
-            )
-        details += [
-            "## Tank at rest",
-            "",
-            "![tank](validation_tank.png)",
-            "",
-            f"`scenes.tank(dim=2, resolution={r['resolution']}, fill_height=H)` in a 1 m box, "
-            f"{r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top row "
-            "of cells at 0.3 and 0.6 of a cell (the jittered 2×2 seeding then leaves some "
-            "or none of the top cells empty), with both free surfaces. Largest RMS and "
-            "largest maximum particle speed over the second half of the run, relative to "
-            "sqrt(g H) ≈ 2.2 m/s.",
-            "",
-            "| H | free surface | particles | RMS speed | max speed | max incl. start-up | run s |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for run in r["runs"]:
-            details.append(
-                f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['surface']} "
-                f"| {run['particles']:,} | {run['rms']:.1e} | {run['max']:.1e} "
-                f"| {run['max_all']:.1e} | {run['wall_s']:.0f} |"
-            )
-        details += [
-            "",
-            f"Threshold: RMS ≤ {TANK_RMS:.0e} and max ≤ {TANK_MAX:.0e} of sqrt(g H) — water "
-            "at rest must look at rest (about 2 mm/s RMS, 2 cm/s for the worst particle at "
-            "this depth).",
-            "",
-        ]
-    if "volume" in results:
-        r = results["volume"]
-        for name, run in r["runs"].items():
-            summary.append(
-                (
-                    f"volume after {r['seconds']:g} s sloshing [{name}]",
-                    f"{run['volume_end']:+.1%} (range {run['volume_min']:+.1%} … "
-                    f"{run['volume_max']:+.1%})",
-                    f"\\|change\\| ≤ {VOLUME_DRIFT:.0%}",
-                    run["volume_pass"],
-                )
-            )
-            if "particles_pass" in run:
-                summary.append(
-                    (
-                        f"particles kept [{name}]",
-                        f"{run['particles_end']:+.2%}",
-                        f"loss ≤ {PARTICLE_LOSS:.1%}",
-                        run["particles_pass"],
-                    )
-                )
-            summary.append(
-                (
-                    f"divergence after projection [{name}]",
-                    f"{run['divergence_rel']:.1e} × sqrt(gH)",
-                    f"≤ {DIVERGENCE:.0e}",
-                    run["divergence_pass"],
-                )
-            )
-        details += [
-            "## Volume and divergence over a long sloshing run",
-            "",
-            "![volume](validation_volume.png)",
-            "",
-            f"`scenes.dam_break(dim=2, resolution={r['resolution']})` (column 0.4 × 0.6 m in a "
-            f"1 m box), {r['seconds']:g} s of sloshing. Volume: cells holding at least one "
-            "particle, relative to t = 0 (`analysis.occupied_cells`). Divergence: the "
-            "solver's own `stats.divergence` (max over fluid cells of |div u − target|·dx "
-            "after the projection), the largest of any step, relative to sqrt(g H) = "
-            f"{math.sqrt(G * r['height']):.2f} m/s (H = column height).",
-            "",
-            "| run | grid | particles | volume at end | volume min / max | particles at end "
-            "| max div·dx / sqrt(gH) | max CG iterations | max CG residual | run s |",
-            "|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for name, run in r["runs"].items():
-            details.append(
-                f"| {name} | {run['grid']} | {run['particles']:,} | {run['volume_end']:+.1%} "
-                f"| {run['volume_min']:+.1%} / {run['volume_max']:+.1%} "
-                f"| {run['particles_end']:+.2%} | {run['divergence_rel']:.1e} "
-                f"| {run['max_cg_iterations']} | {run['max_cg_residual']:.1e} "
-                f"| {run['wall_s']:.0f} |"
-            )
-        details += [
-            "",
-            f"Thresholds: occupied volume within ±{VOLUME_DRIFT:.0%} of the start at the end "
-            "of the run (a liquid must not visibly shrink); without reseeding no more than "
-            f"{PARTICLE_LOSS:.1%} of the particles lost; divergence ≤ {DIVERGENCE:.0e} × "
-            "sqrt(gH), about a hundred times the scale the CG tolerance (1e-6, relative) "
-            "allows in float32. With reseeding the particle count changes by design.",
-            "",
-        ]
-    if "standing_wave" in results:
-        r = results["standing_wave"]
-        for run in r["runs"]:
-            label = f"{run['transfer']}, {run['surface']}, {run['resolution']}²"
-            summary.append(
-                (
-                    f"standing-wave frequency [{label}]",
-                    f"{run['omega_error']:+.1%}",
-                    f"\\|error\\| ≤ {FREQUENCY_ERROR:.0%}",
-                    run["frequency_pass"],
-                )
-            )
-            summary.append(
-                (
-                    f"standing-wave damping ratio [{label}]",
-                    f"{run['damping_ratio']:.4f}",
-                    f"≤ {DAMPING_RATIO}",
-                    run["damping_pass"],
-                )
-            )
-            if run["surface"] == "ghost":
-                summary.append(
-                    (
-                        f"wave energy after 4 periods [{label}]",
-                        f"{run['energy_left_4_periods']:.0%}",
-                        f"≥ {ENERGY_LEFT:.0%}",
-                        run["energy_pass"],
-                    )
-                )
-        details += [
-            "## Standing wave: frequency, damping, FLIP vs PIC energy decay",
-            "",
-            "![standing wave](validation_standing_wave.png)",
-            "",
-            f"`scenes.standing_wave(depth={r['depth']}, amplitude={r['amplitude']}, mode=1)` "
-            f"in a 1 m box: linear theory ω² = g k tanh(k h), k = π/L, gives "
-            f"ω = {r['omega_linear']:.4f} rad/s (period {r['period']:.3f} s; kA = "
-            f"{math.pi * r['amplitude']:.3f}, so nonlinear corrections are ~0.4 %), run for "
-            f"{r['periods']:g} periods. The mode amplitude a(t) = (2h/N) Σ cos(k x_p) "
-            "(`analysis.mode_amplitude`, every particle contributes) is fitted with "
-            "A e^(−γt) cos(ωt + φ) + c (`analysis.fit_damped_cosine`). Damping ratio "
-            "ζ = γ/ω; wave energy left after four periods e^(−2γ·4T) (energy ∝ amplitude²); "
-            "kinetic energy averaged over the last period divided by that over the first "
-            "is shown as a cross-check (it includes FLIP's particle noise, which does not "
-            "decay).",
-            "",
-            "| transfer | free surface | grid | ω error | damping ratio ζ | energy left after "
-            "4 periods | KE last / first period | fit RMS residual / A | run s |",
-            "|---|---|---|---|---|---|---|---|---|",
-        ]
-        for run in r["runs"]:
-            details.append(
-                f"| {run['transfer']} | {run['surface']} | {run['grid']} "
-                f"| {run['omega_error']:+.2%} | {run['damping_ratio']:.4f} "
-                f"| {run['energy_left_4_periods']:.0%} | {run['kinetic_last_over_first']:.2f} "
-                f"| {run['fit_rms'] / r['amplitude']:.3f} | {run['wall_s']:.0f} |"
-            )
-        details += [
-            "",
-            f"Thresholds: frequency within {FREQUENCY_ERROR:.0%} of linear theory; damping "
-            f"ratio ≤ {DAMPING_RATIO} (the physical damping of a water wave this size is "
-            "~1e-5: all of it is numerical); at least "
-            f"{ENERGY_LEFT:.0%} of the wave energy left after four periods. PIC is expected "
-            "to fail the damping and energy checks (that is what FLIP is for); it is held "
-            "to the same thresholds.",
-            "",
-        ]
+    for check, intro, section, threshold in SECTIONS:
+        found = _by_dim(results, check)
+        if not found:
+            continue
+        details += intro(found[0])
+        for r in found:
+            rows, text = section(r)
+            summary += rows
+            details += text
+        details += [threshold, ""]
     for name, measured, threshold, ok in summary:
         lines.append(f"| {name} | {measured} | {threshold} | {_verdict(ok)} |")
     passed = sum(1 for *_, ok in summary if ok)
@@ -756,62 +903,105 @@ def markdown(results: dict, args, wall_s: float) -> str:
 def _strip(results: dict) -> dict:
     """Results without the long per-step series (for the JSON file)."""
     out = json.loads(json.dumps(results))
-    for run in out.get("dam_break", {}).get("runs", []):
-        run.pop("T", None)
-        run.pop("Z", None)
-    for run in out.get("tank", {}).get("runs", []):
-        run.pop("t", None)
-        run.pop("max_series", None)
-    for run in out.get("volume", {}).get("runs", {}).values():
-        run.pop("series", None)
-    for run in out.get("standing_wave", {}).get("runs", []):
-        for key in ("t", "amplitude", "kinetic"):
-            run.pop(key, None)
+    for suffix in ("", "_3d"):
+        for run in out.get(f"dam_break{suffix}", {}).get("runs", []):
+            run.pop("T", None)
+            run.pop("Z", None)
+        for run in out.get(f"tank{suffix}", {}).get("runs", []):
+            run.pop("t", None)
+            run.pop("max_series", None)
+        for run in out.get(f"volume{suffix}", {}).get("runs", {}).values():
+            run.pop("series", None)
+        for run in out.get(f"standing_wave{suffix}", {}).get("runs", []):
+            for key in ("t", "amplitude", "kinetic"):
+                run.pop(key, None)
     return out
+
+
+def settings_from(args) -> dict:
+    """Grid sizes and durations of each check: the options given, else the quick or full
+    defaults; `_3d` entries are the 3D runs'."""
+    quick = args.quick
+
+    def pick(given, quick_value, full_value):
+        return given or (quick_value if quick else full_value)
+
+    return {
+        "dims": sorted(set(args.dims)),
+        "dam_break_cells": pick(args.dam_break_cells, [8, 16], [16, 32, 64]),
+        "dam_break_cells_3d": pick(args.dam_break_cells_3d, [8], [16, 32]),
+        "tank_resolution": pick(args.tank_resolution, 24, 64),
+        "tank_resolution_3d": pick(args.tank_resolution_3d, 12, 32),
+        "tank_seconds": pick(args.tank_seconds, 1.0, 4.0),
+        "volume_resolution": pick(args.volume_resolution, 32, 64),
+        "volume_resolution_3d": pick(args.volume_resolution_3d, 16, 48),
+        "volume_seconds": pick(args.volume_seconds, 2.0, 10.0),
+        "wave_resolutions": pick(args.wave_resolutions, [32], [64, 128]),
+        "wave_resolutions_3d": pick(args.wave_resolutions_3d, [32], [64]),
+        "wave_periods": pick(args.wave_periods, 3.0, 5.0),
+    }
+
+
+# The standing-wave variants run above the first 2D resolution, and in 3D (where every run
+# costs the 2D one times the cells across the depth): the transfers that keep a wave alive.
+FINE_WAVE_VARIANTS = {("FLIP", "binary"), ("FLIP", "ghost"), ("APIC", "ghost")}
+WAVE_VARIANTS_3D = FINE_WAVE_VARIANTS | {("PIC", "ghost")}
+
+
+def run_checks(checks, settings: dict, out_dir) -> dict:
+    """Run `checks` in each of `settings["dims"]`; results keyed by check (2D) and by
+    check + "_3d"."""
+    results: dict = {"settings": settings}
+    for dim in settings["dims"]:
+        key = "" if dim == 2 else "_3d"
+        if "dam_break" in checks:
+            results[f"dam_break{key}"] = check_dam_break(
+                settings[f"dam_break_cells{key}"], out_dir, dim
+            )
+        if "tank" in checks:
+            results[f"tank{key}"] = check_tank(
+                settings[f"tank_resolution{key}"], settings["tank_seconds"], out_dir, dim
+            )
+        if "volume" in checks:
+            results[f"volume{key}"] = check_volume(
+                settings[f"volume_resolution{key}"], settings["volume_seconds"], out_dir, dim
+            )
+        if "standing_wave" in checks:
+            results[f"standing_wave{key}"] = check_standing_wave(
+                settings[f"wave_resolutions{key}"],
+                settings["wave_periods"],
+                out_dir,
+                FINE_WAVE_VARIANTS,
+                dim,
+                None if dim == 2 else WAVE_VARIANTS_3D,
+            )
+    return results
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="coarse grids, short runs")
     parser.add_argument("--only", nargs="+", choices=CHECKS, help="run only these checks")
+    parser.add_argument(
+        "--dims", type=int, nargs="+", choices=(2, 3), default=[2, 3], help="dimensions run"
+    )
     parser.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
     parser.add_argument("--dam-break-cells", type=int, nargs="+", help="cells per column width a")
+    parser.add_argument("--dam-break-cells-3d", type=int, nargs="+", help="the same in 3D")
     parser.add_argument("--tank-resolution", type=int)
+    parser.add_argument("--tank-resolution-3d", type=int)
     parser.add_argument("--tank-seconds", type=float)
     parser.add_argument("--volume-resolution", type=int)
+    parser.add_argument("--volume-resolution-3d", type=int)
     parser.add_argument("--volume-seconds", type=float)
     parser.add_argument("--wave-resolutions", type=int, nargs="+")
+    parser.add_argument("--wave-resolutions-3d", type=int, nargs="+")
     parser.add_argument("--wave-periods", type=float)
     args = parser.parse_args(argv)
-    quick = args.quick
-    settings = {
-        "dam_break_cells": args.dam_break_cells or ([8, 16] if quick else [16, 32, 64]),
-        "tank_resolution": args.tank_resolution or (24 if quick else 64),
-        "tank_seconds": args.tank_seconds or (1.0 if quick else 4.0),
-        "volume_resolution": args.volume_resolution or (32 if quick else 64),
-        "volume_seconds": args.volume_seconds or (2.0 if quick else 10.0),
-        "wave_resolutions": args.wave_resolutions or ([32] if quick else [64, 128]),
-        "wave_periods": args.wave_periods or (3.0 if quick else 5.0),
-    }
-    checks = args.only or CHECKS
+    settings = settings_from(args)
     os.makedirs(args.out, exist_ok=True)
     tick = time.perf_counter()
-    results: dict = {"settings": settings}
-    if "dam_break" in checks:
-        results["dam_break"] = check_dam_break(settings["dam_break_cells"], args.out)
-    if "tank" in checks:
-        results["tank"] = check_tank(
-            settings["tank_resolution"], settings["tank_seconds"], args.out
-        )
-    if "volume" in checks:
-        results["volume"] = check_volume(
-            settings["volume_resolution"], settings["volume_seconds"], args.out
-        )
-    if "standing_wave" in checks:
-        fine = {("FLIP", "binary"), ("FLIP", "ghost"), ("APIC", "ghost")}
-        results["standing_wave"] = check_standing_wave(
-            settings["wave_resolutions"], settings["wave_periods"], args.out, fine
-        )
+    results = run_checks(args.only or CHECKS, settings, args.out)
     wall = time.perf_counter() - tick
     text = markdown(results, args, wall)
     with open(os.path.join(args.out, "validation.md"), "w") as f:

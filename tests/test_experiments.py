@@ -379,3 +379,98 @@ def test_a_benchmark_row_times_the_step_after_the_kernels_are_ready(monkeypatch)
     assert row["rollout_particle_steps_per_s"] == pytest.approx(rate)
     assert "rollout_ms_per_step" not in benchmark.run_case(2, 8, 1, 0, "native", 0)
     assert report.ready_kernels() >= 0
+
+
+def test_the_3d_validation_boxes_hold_the_2d_problems_a_few_cells_deep():
+    a = 0.05715
+    assert validate.dam_break_box(a, 16, 2) == ((6 * a, 2.5 * a), (a, 2 * a))
+    # 3D: a/2 deep (8 cells at a = 16 cells), the column across the whole depth.
+    domain, column = validate.dam_break_box(a, 16, 3)
+    assert domain == pytest.approx((6 * a, 2.5 * a, a / 2)) and column[2] == domain[2]
+    assert column[:2] == pytest.approx((a, 2 * a))
+    # Coarse: never fewer than 4 cells across the depth (dx = 6a / (6 cells) = a / 4).
+    domain, _ = validate.dam_break_box(a, 4, 3)
+    assert domain[2] == pytest.approx(4 * a / 4)
+    assert validate.wave_box_depth(64) == 0.125 and validate.wave_box_depth(16) == 0.25
+    assert validate._suffix(2) == "" and validate._suffix(3) == "_3d"
+
+
+def _parsed(argv):
+    """validate.main's parser state for `argv` without running a check (via settings_from)."""
+    from types import SimpleNamespace
+
+    defaults = dict.fromkeys(
+        (
+            "dam_break_cells", "dam_break_cells_3d", "tank_resolution", "tank_resolution_3d",
+            "tank_seconds", "volume_resolution", "volume_resolution_3d", "volume_seconds",
+            "wave_resolutions", "wave_resolutions_3d", "wave_periods",
+        )
+    )  # fmt: skip
+    return SimpleNamespace(**{**defaults, "quick": False, "dims": [3, 2], **argv})
+
+
+def test_the_validation_settings_are_the_given_sizes_else_quick_or_full_defaults():
+    full = validate.settings_from(_parsed({}))
+    quick = validate.settings_from(_parsed({"quick": True}))
+    assert full["dims"] == [2, 3] and quick["dims"] == [2, 3]
+    # Every 2D size has its 3D counterpart, coarser in the 3D runs, finer in the full run.
+    for key in ("dam_break_cells", "tank_resolution", "volume_resolution", "wave_resolutions"):
+        assert key + "_3d" in full
+        assert np.max(full[key + "_3d"]) <= np.max(full[key])
+        assert np.max(quick[key + "_3d"]) <= np.max(full[key + "_3d"])
+    given = validate.settings_from(_parsed({"quick": True, "tank_resolution_3d": 20}))
+    assert given["tank_resolution_3d"] == 20 and given["tank_resolution"] == 24
+
+
+def _dam_break_result(dim, mean_abs):
+    t_exp, z_exp = validate.load_martin_moyce()
+    run = {
+        "cells_per_a": 8, "grid": "48x20" if dim == 2 else "48x20x4", "particles": 1000,
+        "mean_abs": mean_abs, "max_abs": 2 * mean_abs, "mean_signed": mean_abs,
+        "best_shift_T": 0.2, "shifted_mean_abs": 0.02, "max_divergence": 1e-6,
+        "wall_s": 1.0, "z_at_exp": list(z_exp), "pass": mean_abs <= validate.FRONT_MEAN_ERROR,
+    }  # fmt: skip
+    return {"dim": dim, "a": 0.05715, "runs": [run], "T_exp": list(t_exp), "Z_exp": list(z_exp)}
+
+
+def _tank_result(dim, speed):
+    run = {
+        "top_cell_fraction": 0.3, "surface": "ghost", "rms": speed / 10, "max": speed,
+        "max_all": speed, "particles": 1000, "wall_s": 1.0,
+        "pass": speed / 10 <= validate.TANK_RMS and speed <= validate.TANK_MAX,
+    }  # fmt: skip
+    return {"dim": dim, "resolution": 16, "seconds": 1.0, "runs": [run]}
+
+
+def test_the_validation_report_gives_2d_and_3d_their_own_rows_sections_and_plots():
+    from types import SimpleNamespace
+
+    results = {
+        "dam_break": _dam_break_result(2, 0.07),
+        "dam_break_3d": _dam_break_result(3, 0.12),  # fails: above 10 %
+        "tank": _tank_result(2, 1e-3),
+        "tank_3d": _tank_result(3, 2e-2),  # fails: above 1e-2
+    }
+    text = validate.markdown(results, SimpleNamespace(quick=True), 60.0)
+    assert "2 of 4 checks pass." in text
+    assert "| dam break front vs Martin & Moyce, 3D, a = 8 cells | mean 12.0%" in text
+    assert "3D, H = 0.5 m + 0.3 dx, ghost: spurious speed" in text
+    for check in ("dam_break", "tank"):
+        assert f"(validation_{check}.png)" in text and f"(validation_{check}_3d.png)" in text
+    assert text.count("### 3D") == 2 and "| 8 | 48x20x4 | 1,000 |" in text
+    # A 2D-only report has no 3D section, and the JSON form drops no verdict.
+    only_2d = validate.markdown({"tank": results["tank"]}, SimpleNamespace(quick=False), 1.0)
+    assert "### 3D" not in only_2d and "1 of 1 checks pass." in only_2d
+    stripped = validate._strip(results)
+    assert stripped["tank_3d"]["runs"][0]["pass"] is False
+    assert "Z" not in stripped["dam_break_3d"]["runs"][0]
+
+
+def test_a_3d_dam_break_check_runs_and_draws_its_plot(tmp_path):
+    """The 3D dam break at 4 cells per column width (24 x 10 x 4 cells): the front is found
+    and runs out along the floor, the report's row and the _3d plot are written."""
+    result = validate.check_dam_break([4], str(tmp_path), dim=3)
+    (run,) = result["runs"]
+    assert result["dim"] == 3 and run["grid"] == "24x10x4"
+    assert np.isfinite(run["mean_abs"]) and run["Z"][-1] > 2.0 > run["Z"][0]
+    assert (tmp_path / "validation_dam_break_3d.png").stat().st_size > 0
