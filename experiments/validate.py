@@ -978,7 +978,9 @@ def run_checks(checks, settings: dict, out_dir) -> dict:
     return results
 
 
-def main(argv=None) -> int:
+def make_parser() -> argparse.ArgumentParser:
+    """The command line: which checks, in which dimensions, at which sizes (None: the quick or
+    full default, `settings_from`)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="coarse grids, short runs")
     parser.add_argument("--only", nargs="+", choices=CHECKS, help="run only these checks")
@@ -997,7 +999,11 @@ def main(argv=None) -> int:
     parser.add_argument("--wave-resolutions", type=int, nargs="+")
     parser.add_argument("--wave-resolutions-3d", type=int, nargs="+")
     parser.add_argument("--wave-periods", type=float)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = make_parser().parse_args(argv)
     settings = settings_from(args)
     os.makedirs(args.out, exist_ok=True)
     tick = time.perf_counter()

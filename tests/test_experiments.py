@@ -395,31 +395,19 @@ def test_the_3d_validation_boxes_hold_the_2d_problems_a_few_cells_deep():
     assert validate._suffix(2) == "" and validate._suffix(3) == "_3d"
 
 
-def _parsed(argv):
-    """validate.main's parser state for `argv` without running a check (via settings_from)."""
-    from types import SimpleNamespace
-
-    defaults = dict.fromkeys(
-        (
-            "dam_break_cells", "dam_break_cells_3d", "tank_resolution", "tank_resolution_3d",
-            "tank_seconds", "volume_resolution", "volume_resolution_3d", "volume_seconds",
-            "wave_resolutions", "wave_resolutions_3d", "wave_periods",
-        )
-    )  # fmt: skip
-    return SimpleNamespace(**{**defaults, "quick": False, "dims": [3, 2], **argv})
-
-
 def test_the_validation_settings_are_the_given_sizes_else_quick_or_full_defaults():
-    full = validate.settings_from(_parsed({}))
-    quick = validate.settings_from(_parsed({"quick": True}))
+    parse = validate.make_parser().parse_args
+    full = validate.settings_from(parse([]))
+    quick = validate.settings_from(parse(["--quick"]))
     assert full["dims"] == [2, 3] and quick["dims"] == [2, 3]
     # Every 2D size has its 3D counterpart, coarser in the 3D runs, finer in the full run.
     for key in ("dam_break_cells", "tank_resolution", "volume_resolution", "wave_resolutions"):
         assert key + "_3d" in full
         assert np.max(full[key + "_3d"]) <= np.max(full[key])
         assert np.max(quick[key + "_3d"]) <= np.max(full[key + "_3d"])
-    given = validate.settings_from(_parsed({"quick": True, "tank_resolution_3d": 20}))
+    given = validate.settings_from(parse(["--quick", "--tank-resolution-3d", "20", "--dims", "3"]))
     assert given["tank_resolution_3d"] == 20 and given["tank_resolution"] == 24
+    assert given["dims"] == [3]
 
 
 def _dam_break_result(dim, mean_abs):
