@@ -1,6 +1,6 @@
 """Validation report: jaxflip against experiment, theory and its own invariants.
 
-    python experiments/validate.py                 # full report, 2D and 3D, ~12 min on 2 cores
+    python experiments/validate.py                 # full report, 2D and 3D, ~15 min on 2 cores
     python experiments/validate.py --quick         # coarse grids, short runs, ~3 min
     python experiments/validate.py --only dam_break standing_wave --out /tmp/v
 
@@ -250,6 +250,16 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
     }
 
 
+# The tank's runs: both free surfaces, and the binary one with the volume correction (which
+# keeps a slosh's volume, `check_volume`), to show what that costs a liquid at rest.
+TANK_VARIANTS = (("binary", {}), ("ghost", {}), ("binary", {"volume_correction": 0.2}))
+
+
+def _variant(surface: str, options: dict) -> str:
+    """A run's name in the report: the free surface, then any options set."""
+    return ", ".join([surface] + [f"{k}={v}" for k, v in options.items()])
+
+
 def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
     """Tanks at rest (a 1 m square or cube): particle speeds relative to sqrt(g H), for a
     fill height on a cell boundary and two that cut the top cells, binary and ghost-fluid
@@ -263,9 +273,9 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
     runs = []
     for fraction in (0.0, 0.3, 0.6):
         depth = 0.5 + fraction * dx
-        for surface in ("binary", "ghost"):
+        for surface, options in TANK_VARIANTS:
             scene = jaxflip.scenes.tank(
-                dim=dim, resolution=resolution, fill_height=depth, free_surface=surface
+                dim=dim, resolution=resolution, fill_height=depth, free_surface=surface, **options
             )
             n_steps = math.ceil(seconds / scene.config.dt)
 
@@ -282,6 +292,8 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
                 "depth": depth,
                 "top_cell_fraction": fraction,
                 "surface": surface,
+                "options": options,
+                "variant": _variant(surface, options),
                 "rms": float(np.max(np.asarray(series["rms"])[late])) / scale,
                 "max": float(np.max(np.asarray(series["max"])[late])) / scale,
                 "max_all": float(np.max(series["max"])) / scale,
@@ -291,28 +303,28 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
             run["pass"] = run["rms"] <= TANK_RMS and run["max"] <= TANK_MAX
             runs.append(run)
             print(
-                f"tank {dim}D {resolution} depth {depth:.4f} {surface}: rms {run['rms']:.2e}, max "
-                f"{run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
+                f"tank {dim}D {resolution} depth {depth:.4f} {run['variant']}: rms "
+                f"{run['rms']:.2e}, max {run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
                 flush=True,
             )
     plt = _pyplot()
 
-    fig, ax = plt.subplots(figsize=(7, 3.8))
+    fig, ax = plt.subplots(figsize=(7, 5.2))
     for run in runs:
-        ls = "-" if run["surface"] == "binary" else "--"
+        ls = "-." if run["options"] else "-" if run["surface"] == "binary" else "--"
         ax.semilogy(
             run["t"],
             np.maximum(run["max_series"], 1e-9),
             ls,
             color=f"C{int(round(run['top_cell_fraction'] * 10 / 3))}",
             lw=1,
-            label=f"H = 0.5 m + {run['top_cell_fraction']:.1f} dx, {run['surface']}",
+            label=f"H = 0.5 m + {run['top_cell_fraction']:.1f} dx, {run['variant']}",
         )
     ax.axhline(TANK_MAX, color="k", ls=":", lw=1, label="threshold (max)")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("max particle speed / sqrt(g H)")
     ax.set_title(f"tank at rest, {_grid_name(resolution, dim)}")
-    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, f"validation_tank{_suffix(dim)}.png"), dpi=120)
@@ -330,6 +342,7 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
 
     variants = {
         "plain": {},
+        "volume_correction=0.2": {"volume_correction": 0.2},
         "volume_correction=0.2, reseed_every=1": {"volume_correction": 0.2, "reseed_every": 1},
     }
     runs = {}
@@ -611,7 +624,7 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
     summary = [
         (
             f"tank at rest, {dim}D, H = 0.5 m + {run['top_cell_fraction']:.1f} dx, "
-            f"{run['surface']}: spurious speed",
+            f"{run['variant']}: spurious speed",
             f"RMS {run['rms']:.1e}, max {run['max']:.1e} × sqrt(gH)",
             f"RMS ≤ {TANK_RMS:.0e}, max ≤ {TANK_MAX:.0e}",
             run["pass"],
@@ -628,16 +641,18 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
         f"`scenes.tank(dim={dim}, resolution={r['resolution']}, fill_height=H)` in a 1 m "
         f"{box}, {r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top "
         f"row of cells at 0.3 and 0.6 of a cell (the jittered {seeding} seeding then leaves "
-        "some or none of the top cells empty), with both free surfaces. Largest RMS and "
+        "some or none of the top cells empty), with both free surfaces, and with the binary "
+        "one and `volume_correction=0.2` (which keeps a slosh's volume, below). Largest RMS and "
         "largest maximum particle speed over the second half of the run, relative to "
         "sqrt(g H) ≈ 2.2 m/s.",
         "",
-        "| H | free surface | particles | RMS speed | max speed | max incl. start-up | run s |",
+        "| H | free surface, options | particles | RMS speed | max speed | max incl. start-up "
+        "| run s |",
         "|---|---|---|---|---|---|---|",
     ]
     for run in r["runs"]:
         details.append(
-            f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['surface']} "
+            f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['variant']} "
             f"| {run['particles']:,} | {run['rms']:.1e} | {run['max']:.1e} "
             f"| {run['max_all']:.1e} | {run['wall_s']:.0f} |"
         )
