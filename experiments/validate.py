@@ -255,9 +255,14 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
 TANK_VARIANTS = (("binary", {}), ("ghost", {}), ("binary", {"volume_correction": 0.2}))
 
 
-def _variant(surface: str, options: dict) -> str:
-    """A run's name in the report: the free surface, then any options set."""
-    return ", ".join([surface] + [f"{k}={v}" for k, v in options.items()])
+def _options_name(options: dict) -> str:
+    """Options as the report names them: "volume_correction=0.2, reseed_every=1"."""
+    return ", ".join(f"{k}={v}" for k, v in options.items())
+
+
+def _variant(run: dict) -> str:
+    """A tank run's name in the report: the free surface, then any options set."""
+    return ", ".join(filter(None, (run["surface"], _options_name(run["options"]))))
 
 
 def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
@@ -293,7 +298,6 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
                 "top_cell_fraction": fraction,
                 "surface": surface,
                 "options": options,
-                "variant": _variant(surface, options),
                 "rms": float(np.max(np.asarray(series["rms"])[late])) / scale,
                 "max": float(np.max(np.asarray(series["max"])[late])) / scale,
                 "max_all": float(np.max(series["max"])) / scale,
@@ -303,7 +307,7 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
             run["pass"] = run["rms"] <= TANK_RMS and run["max"] <= TANK_MAX
             runs.append(run)
             print(
-                f"tank {dim}D {resolution} depth {depth:.4f} {run['variant']}: rms "
+                f"tank {dim}D {resolution} depth {depth:.4f} {_variant(run)}: rms "
                 f"{run['rms']:.2e}, max {run['max']:.2e} (sqrt(gH); {totals['wall_s']:.0f} s)",
                 flush=True,
             )
@@ -318,7 +322,7 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
             ls,
             color=f"C{int(round(run['top_cell_fraction'] * 10 / 3))}",
             lw=1,
-            label=f"H = 0.5 m + {run['top_cell_fraction']:.1f} dx, {run['variant']}",
+            label=f"H = 0.5 m + {run['top_cell_fraction']:.1f} dx, {_variant(run)}",
         )
     ax.axhline(TANK_MAX, color="k", ls=":", lw=1, label="threshold (max)")
     ax.set_xlabel("t [s]")
@@ -340,15 +344,12 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
     import jaxflip
     from jaxflip import analysis
 
-    variants = {
-        "plain": {},
-        "volume_correction=0.2": {"volume_correction": 0.2},
-        "volume_correction=0.2, reseed_every=1": {"volume_correction": 0.2, "reseed_every": 1},
-    }
+    variants = ({}, {"volume_correction": 0.2}, {"volume_correction": 0.2, "reseed_every": 1})
     runs = {}
     height = 0.6
     scale = math.sqrt(G * height)
-    for name, options in variants.items():
+    for options in variants:
+        name = _options_name(options) or "plain"
         scene = jaxflip.scenes.dam_break(dim=dim, resolution=resolution, **options)
         n_steps = math.ceil(seconds / scene.config.dt)
 
@@ -556,7 +557,8 @@ def _verdict(ok: bool) -> str:
 
 def _by_dim(results: dict, check: str) -> list[dict]:
     """The check's results present, 2D first: `results[check]` (2D), `results[check_3d]`."""
-    return [results[key] for key in (check, f"{check}_3d") if key in results]
+    keys = (check + _suffix(dim) for dim in (2, 3))
+    return [results[key] for key in keys if key in results]
 
 
 def _dam_break_markdown(r: dict) -> tuple[list, list]:
@@ -624,7 +626,7 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
     summary = [
         (
             f"tank at rest, {dim}D, H = 0.5 m + {run['top_cell_fraction']:.1f} dx, "
-            f"{run['variant']}: spurious speed",
+            f"{_variant(run)}: spurious speed",
             f"RMS {run['rms']:.1e}, max {run['max']:.1e} × sqrt(gH)",
             f"RMS ≤ {TANK_RMS:.0e}, max ≤ {TANK_MAX:.0e}",
             run["pass"],
@@ -652,7 +654,7 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
     ]
     for run in r["runs"]:
         details.append(
-            f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {run['variant']} "
+            f"| 0.5 m + {run['top_cell_fraction']:.1f} dx | {_variant(run)} "
             f"| {run['particles']:,} | {run['rms']:.1e} | {run['max']:.1e} "
             f"| {run['max_all']:.1e} | {run['wall_s']:.0f} |"
         )
@@ -915,21 +917,24 @@ def markdown(results: dict, args, wall_s: float) -> str:
     return "\n".join(lines + details)
 
 
+# The per-step series of each check's runs, left out of the JSON file.
+SERIES = {
+    "dam_break": ("T", "Z"),
+    "tank": ("t", "max_series"),
+    "volume": ("series",),
+    "standing_wave": ("t", "amplitude", "kinetic"),
+}
+
+
 def _strip(results: dict) -> dict:
     """Results without the long per-step series (for the JSON file)."""
     out = json.loads(json.dumps(results))
-    for suffix in ("", "_3d"):
-        for run in out.get(f"dam_break{suffix}", {}).get("runs", []):
-            run.pop("T", None)
-            run.pop("Z", None)
-        for run in out.get(f"tank{suffix}", {}).get("runs", []):
-            run.pop("t", None)
-            run.pop("max_series", None)
-        for run in out.get(f"volume{suffix}", {}).get("runs", {}).values():
-            run.pop("series", None)
-        for run in out.get(f"standing_wave{suffix}", {}).get("runs", []):
-            for key in ("t", "amplitude", "kinetic"):
-                run.pop(key, None)
+    for check, series in SERIES.items():
+        for r in _by_dim(out, check):
+            runs = r["runs"].values() if isinstance(r["runs"], dict) else r["runs"]
+            for run in runs:
+                for key in series:
+                    run.pop(key, None)
     return out
 
 
@@ -968,7 +973,7 @@ def run_checks(checks, settings: dict, out_dir) -> dict:
     check + "_3d"."""
     results: dict = {"settings": settings}
     for dim in settings["dims"]:
-        key = "" if dim == 2 else "_3d"
+        key = _suffix(dim)
         if "dam_break" in checks:
             results[f"dam_break{key}"] = check_dam_break(
                 settings[f"dam_break_cells{key}"], out_dir, dim

@@ -423,7 +423,7 @@ def _dam_break_result(dim, mean_abs):
 
 def _tank_result(dim, speed):
     run = {
-        "top_cell_fraction": 0.3, "surface": "ghost", "options": {}, "variant": "ghost",
+        "top_cell_fraction": 0.3, "surface": "ghost", "options": {},
         "rms": speed / 10, "max": speed,
         "max_all": speed, "particles": 1000, "wall_s": 1.0,
         "pass": speed / 10 <= validate.TANK_RMS and speed <= validate.TANK_MAX,
