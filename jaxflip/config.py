@@ -100,7 +100,8 @@ class Config:
       particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default).
       volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
         expand back to the nominal density (`surface.volume_correction`).
-      volume_slack: density excess over nominal that is tolerated before correcting.
+      volume_slack: density excess over nominal that is tolerated before correcting (of
+        the averaged density, whose seeding noise is +-0.05 in 2D, +-0.03 in 3D).
       reseed_every: run particle count control (`jaxflip.reseed`) every this many steps;
         0 turns it off.
       reseed_min, reseed_max: the band of particles per interior cell kept by reseeding
@@ -163,7 +164,7 @@ class Config:
     surface_smoothing: int = 0
     particles_per_cell: int = 0
     volume_correction: float = 0.0
-    volume_slack: float = 0.1
+    volume_slack: float = 0.02
     reseed_every: int = 0
     reseed_min: int = 0
     reseed_max: int = 0

@@ -29,7 +29,12 @@ def _per_axis(particles_per_cell: int, dim: int) -> int | None:
 
 
 def seed_region(inside, low, high, dx: float, particles_per_cell: int, key) -> np.ndarray:
-    """Jittered particles in the cells overlapping [low, high] whose position passes `inside`.
+    """Jittered particles in the cells overlapping [low, high], selected by `inside`.
+
+    With k^d particles per cell, a particle is kept when the centre of its sub-cell passes
+    `inside` (so cut cells fill by whole sub-cells, alike along a flat edge) and is then
+    pulled toward that centre until its own position passes too; with any other count, when
+    its position passes.
 
     Args:
       inside: function [M, d] -> [M] bool selecting the region (e.g. a box or a ball).
@@ -58,7 +63,27 @@ def seed_region(inside, low, high, dx: float, particles_per_cell: int, key) -> n
     else:
         offsets = jitter
     x = ((cells[:, None, :] + offsets) * dx).reshape(-1, dim)
-    return x[inside(x)]
+    if k is None:
+        return x[inside(x)]
+    # With sub-cells, a particle is kept when its sub-cell's centre is inside, not its
+    # jittered position: a region whose edge cuts a row of cells then fills every cell of
+    # that row alike (by whole sub-cells) instead of leaving some of them empty at random,
+    # which a resting tank filled to such a height felt as a bumpy surface and moved.
+    centres = ((cells[:, None, :] + (sub[None, :, :] + 0.5) / k) * dx).reshape(-1, dim)
+    keep = inside(centres)
+    return _pulled_inside(x[keep], centres[keep], inside)
+
+
+def _pulled_inside(x: np.ndarray, centres: np.ndarray, inside, halvings: int = 8):
+    """[M, d] positions x moved toward their (inside) centres, halving the jitter of those
+    still outside, so a kept particle never lies outside the region; after `halvings`
+    halvings a particle still outside sits at its centre."""
+    for _ in range(halvings):
+        outside = ~inside(x)
+        if not outside.any():
+            return x
+        x = np.where(outside[:, None], 0.5 * (x + centres), x)
+    return np.where(inside(x)[:, None], x, centres)
 
 
 def in_box(low, high):

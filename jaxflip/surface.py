@@ -145,6 +145,25 @@ def interior_cells(counts: jnp.ndarray, solid: jnp.ndarray) -> jnp.ndarray:
     return (counts > 0) & surrounded((counts > 0) | solid)
 
 
+# [1, 2, 1] passes that average the particle density before `volume_correction` reads it:
+# 2 left the 2D seeding noise at +-0.08, 4 at +-0.05 (tank at 64^2, t = 0).
+DENSITY_SMOOTHING = 4
+
+
+def masked_smooth(field: jnp.ndarray, mask: jnp.ndarray, passes: int) -> jnp.ndarray:
+    """[*shape] `passes` of `smooth` over the cells where `mask` holds, normalised by the
+    smoothed mask, so cells outside neither add nor dilute (a normalised convolution).
+
+    Cells the smoothed mask does not reach keep their own value.
+    """
+    weight = mask.astype(field.dtype)
+    total, covered = field * weight, weight
+    for _ in range(passes):
+        total, covered = smooth(total), smooth(covered)
+    reached = covered > 0
+    return jnp.where(reached, total / jnp.where(reached, covered, 1.0), field)
+
+
 def volume_correction(
     x: jnp.ndarray,
     alive: jnp.ndarray,
@@ -157,13 +176,26 @@ def volume_correction(
 
     FLIP particles slowly bunch up, and the liquid they mark shrinks (a dam break loses
     ~17 % of its occupied cells in 5 s at 64^2). Where the hat-weighted particle density
-    rho is off nominal by more than `volume_slack`, the projection is asked for
+    rho (averaged over `DENSITY_SMOOTHING` passes of `masked_smooth`) is off nominal by
+    more than `volume_slack`, the projection is asked for
     div u = strength * (rho - 1 -+ slack) / dt instead of 0: crowded liquid expands, and
     sparse interior liquid contracts (surface cells are legitimately part-full and are only
     ever expanded). Carries no gradient (a discrete, slowly varying correction).
     """
-    rho = lax.stop_gradient(particle_density(x, alive, config))
-    interior = interior_cells(particle_counts(x, alive, config), solid)
+    counts = particle_counts(x, alive, config)
+    interior = interior_cells(counts, solid)
+    raw = lax.stop_gradient(particle_density(x, alive, config))
+    # The jittered seeding alone puts a cell's density at 0.66-1.43 (std 0.11, 2D 64^2 tank
+    # at t = 0), which read raw set a resting tank moving from the first step. Averaged over
+    # neighbours of the same kind (interior over interior; surface over all occupied cells,
+    # so the surface's part-full cells do not read as sparse interior) it stays within
+    # 0.95-1.05 there (0.98-1.02 in 3D at 32^3), while liquid packed over many cells still
+    # reads as packed.
+    rho = jnp.where(
+        interior,
+        masked_smooth(raw, interior, DENSITY_SMOOTHING),
+        masked_smooth(raw, (counts > 0) & ~solid, DENSITY_SMOOTHING),
+    )
     slack = config.volume_slack
     excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)
     excess = jnp.where(interior & (rho < 1.0 - slack), rho - 1.0 + slack, excess)

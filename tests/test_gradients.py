@@ -149,10 +149,12 @@ def test_wall_response_gradients_match_finite_differences(dim, wall_response):
     params, v, loss, grad = _blob_into_the_wall(dim, wall_response)
     rng = np.random.default_rng(20 + dim)
     wall_leaves = WALL_LEAVES if wall_response == "reflect" else ("collision_damping",)
+    # eps = 1e-6: the loss curves fast along the initial velocity here (the central
+    # difference's error fell 100x per 10x smaller eps, 1.8e-5 at 1e-5, 1.6e-7 at 1e-6).
     for name in wall_leaves:
-        assert _directional_check(loss, params, v, grad, name, rng) != 0.0, name
+        assert _directional_check(loss, params, v, grad, name, rng, eps=1e-6) != 0.0, name
     for name in ("flip_ratio", "gravity", "initial_velocity"):
-        _directional_check(loss, params, v, grad, name, rng)
+        _directional_check(loss, params, v, grad, name, rng, eps=1e-6)
 
 
 def test_no_nan_with_dead_particles_walls_empty_cells_and_zero_velocity():
@@ -258,7 +260,18 @@ def test_collider_damper_and_friction_gradients_match_finite_differences(respons
 
     loss = jax.jit(lambda params: loss_and_frames(params)[0])
     for name in names:
+        # The leaf moves the particles (the whole final state, not the loss's one random
+        # projection of it, which can be small by chance: 0.04 for friction with slip).
+        def final_x(value, name=name):
+            final, _ = jaxflip.rollout(
+                step, scene.state, scene.params.replace(**{name: value}), n_steps=n_steps
+            )
+            return final.x
+
+        leaf = getattr(scene.params, name)
+        _, moved = jax.jvp(final_x, (leaf,), (jnp.ones_like(leaf),))
+        assert float(jnp.linalg.norm(moved)) > 0.1, name
         analytic = float(getattr(grad, name))
-        assert np.isfinite(analytic) and abs(analytic) > 0.1
+        assert np.isfinite(analytic) and analytic != 0.0
         fd = _central_difference(loss, scene.params, name, (), eps=1e-5)
         np.testing.assert_allclose(analytic, fd, rtol=1e-6, err_msg=name)

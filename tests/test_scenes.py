@@ -1,9 +1,11 @@
 """Scene builders: grid sizing, seeding, colours, determinism."""
 
+import jax
 import numpy as np
 import pytest
 
 import jaxflip
+from jaxflip import seeding
 from jaxflip.state import FOAM_RED_THRESHOLD
 
 
@@ -31,6 +33,29 @@ def test_column_is_filled_with_2_to_the_d_particles_per_cell(dim):
     sub = np.floor(x / (scene.config.dx / 2)).astype(int)
     assert len(np.unique(sub, axis=0)) == len(x)
     assert np.all(np.asarray(scene.state.v) == 0) and bool(np.all(scene.state.alive))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("top_fraction", [0.3, 0.6, 0.8])
+def test_a_cut_row_of_cells_is_filled_alike_and_nothing_lies_outside(dim, top_fraction):
+    """A region whose edge cuts a row of cells fills every cell of the row with the same
+    number of particles (the sub-cells whose centres are inside), so a tank's surface is
+    flat; every particle still lies inside the region."""
+    dx, cells = 0.1, 6
+    height = (cells + top_fraction) * dx
+    high = np.array([1.0, height, 0.5][:dim])
+    inside = seeding.in_box(np.zeros(dim), high)
+    x = seeding.seed_region(inside, np.zeros(dim), high, dx, 2**dim, jax.random.PRNGKey(7))
+    assert np.all(inside(x))
+    per_cell = np.zeros(np.ceil(high / dx - 1e-9).astype(int), int)
+    np.add.at(per_cell, tuple(np.floor(x / dx).astype(int).T), 1)
+    top = per_cell[:, cells]
+    sub_rows_inside = 1 if top_fraction < 0.75 else 2  # sub-cell centres at 0.25, 0.75 dx
+    assert np.all(top == sub_rows_inside * 2 ** (dim - 1))
+    assert np.all(per_cell[:, :cells] == 2**dim)
+    # The jitter is kept where it fits: the top row's particles are not all at one height.
+    y_top = x[np.floor(x[:, 1] / dx).astype(int) == cells, 1]
+    assert np.ptp(y_top) > 0.1 * dx
 
 
 def test_seeding_is_deterministic_per_seed():

@@ -1,5 +1,7 @@
 """The free surface: fluid cells, the particle SDF, the ghost-fluid surface."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,15 +99,88 @@ def _max_speed(scene, seconds=2.0):
     return float(np.sqrt(np.sum(np.asarray(frames.v) ** 2, axis=-1)).max())
 
 
+def test_a_tank_filled_to_a_height_that_cuts_the_top_cells_stays_at_rest():
+    """0.47 m at 32 cells leaves the top row 4 % full: the seeding fills all of its cells
+    alike (here none), so the binary surface is flat and nothing moves."""
+    scene = jaxflip.scenes.tank(dim=2, resolution=32, fill_height=0.47)
+    assert _max_speed(scene) < 1e-4 * np.sqrt(9.81 * 0.47)
+
+
 def test_ghost_fluid_tank_at_rest_has_less_spurious_motion_than_binary():
-    """A tank whose top row is 4 % full: which surface cells hold a particle is random, so
-    the binary surface is ragged by whole cells; the ghost-fluid surface follows the
-    particles between cell centres."""
+    """A tank with a few stray particles just inside the row above its surface: the binary
+    surface is ragged by whole cells there; the ghost-fluid surface follows the particles
+    between cell centres."""
+    rng = np.random.default_rng(0)
+    columns = np.flatnonzero(rng.uniform(size=32) < 0.15)
+    stray = (
+        np.stack(
+            [
+                columns + rng.uniform(0.0, 1.0, columns.size),
+                16 + rng.uniform(0.0, 0.04, columns.size),
+            ],
+            axis=1,
+        )
+        / 32
+    )
     speeds = {}
     for free_surface in ("binary", "ghost"):
         scene = jaxflip.scenes.tank(
-            dim=2, resolution=32, fill_height=0.47, free_surface=free_surface
+            dim=2, resolution=32, fill_height=0.5, free_surface=free_surface, capacity=4096 + 32
         )
-        speeds[free_surface] = _max_speed(scene)
+        n = scene.n_particles
+        x = np.asarray(scene.state.x).copy()
+        alive = np.asarray(scene.state.alive).copy()
+        x[n : n + columns.size] = stray
+        alive[n : n + columns.size] = True
+        state = scene.state.replace(x=jnp.asarray(x, scene.state.x.dtype), alive=jnp.asarray(alive))
+        speeds[free_surface] = _max_speed(dataclasses.replace(scene, state=state))
+    assert columns.size > 2
     assert speeds["ghost"] < speeds["binary"]
-    assert speeds["ghost"] < 0.03 * np.sqrt(9.81 * 0.47)
+    assert speeds["ghost"] < 0.03 * np.sqrt(9.81 * 0.5)
+
+
+def test_masked_smoothing_averages_over_the_mask_only():
+    rng = np.random.default_rng(1)
+    mask = np.zeros((10, 9), bool)
+    mask[2:8, 1:7] = True
+    field = np.where(mask, 1.5, rng.uniform(-50.0, 50.0, mask.shape))
+    out = np.asarray(surface.masked_smooth(jnp.asarray(field), jnp.asarray(mask), 1))
+    np.testing.assert_allclose(out[mask], 1.5, rtol=1e-12)  # what lies outside adds nothing
+    reached = np.zeros_like(mask)
+    reached[1:9, 0:8] = True  # one pass reaches one cell beyond the mask along each axis
+    np.testing.assert_allclose(out[reached], 1.5, rtol=1e-12)
+    np.testing.assert_array_equal(out[~reached], field[~reached])
+    noisy = np.where(mask, 1.0 + 0.2 * rng.standard_normal(mask.shape), 0.0)
+    smoothed = np.asarray(surface.masked_smooth(jnp.asarray(noisy), jnp.asarray(mask), 3))
+    assert abs(smoothed[mask].mean() - noisy[mask].mean()) < 0.05
+    assert smoothed[mask].std() < 0.5 * noisy[mask].std()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_volume_correction_leaves_seeded_liquid_alone_and_expands_packed_liquid(dim):
+    resolution = 32 if dim == 2 else 16
+    scene = jaxflip.scenes.tank(
+        dim=dim, resolution=resolution, fill_height=0.5, volume_correction=0.2
+    )
+    config, state = scene.config, scene.state
+    solid = jnp.zeros(config.shape, bool)
+    fluid = surface.mark_fluid(state.x, state.alive, solid, config)
+    target = surface.volume_correction(state.x, state.alive, fluid, solid, config.dt, config)
+    # The jittered seeding's cell-to-cell noise (raw density 0.66-1.43) is averaged out to
+    # within a few hundredths of the slack: a small correction, none on average.
+    excess = np.asarray(target) * config.dt / config.volume_correction
+    assert np.abs(excess).max() < 0.05
+    assert abs(excess[np.asarray(fluid)].mean()) < 2e-3
+    packed = state.x.at[:, 1].multiply(0.8)  # the same particles in 80 % of the height
+    fluid = surface.mark_fluid(packed, state.alive, solid, config)
+    target = np.asarray(
+        surface.volume_correction(packed, state.alive, fluid, solid, config.dt, config)
+    )
+    interior = np.asarray(
+        surface.interior_cells(surface.particle_counts(packed, state.alive, config), solid)
+    )
+    assert np.all(target >= 0) and np.all(target[~np.asarray(fluid)] == 0)
+    # Density 1.25 in the interior: div u = strength (1.25 - 1 - slack) / dt there.
+    expected = 0.2 * (0.25 - config.volume_slack) / config.dt
+    np.testing.assert_allclose(np.median(target[interior]), expected, rtol=0.1)
+    assert np.mean(target[interior] > 0.5 * expected) > 0.9
