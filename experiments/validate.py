@@ -642,8 +642,10 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
         "",
         f"`scenes.tank(dim={dim}, resolution={r['resolution']}, fill_height=H)` in a 1 m "
         f"{box}, {r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top "
-        f"row of cells at 0.3 and 0.6 of a cell (the jittered {seeding} seeding then leaves "
-        "some or none of the top cells empty), with both free surfaces, and with the binary "
+        f"row of cells at 0.3 and 0.6 of a cell (the jittered {seeding} seeding keeps the "
+        "particles whose sub-cell centre is inside, so both fill the lower half of every top "
+        "cell alike: the binary surface is flat, the ghost one follows the jittered "
+        "particles), with both free surfaces, and with the binary "
         "one and `volume_correction=0.2` (which keeps a slosh's volume, below). Largest RMS and "
         "largest maximum particle speed over the second half of the run, relative to "
         "sqrt(g H) ≈ 2.2 m/s.",

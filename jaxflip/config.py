@@ -101,7 +101,8 @@ class Config:
       volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
         expand back to the nominal density (`surface.volume_correction`).
       volume_slack: density excess over nominal that is tolerated before correcting (of
-        the averaged density, whose seeding noise is +-0.05 in 2D, +-0.03 in 3D).
+        the density averaged over neighbouring cells, whose seeding noise is +-0.05 in 2D
+        and +-0.03 in 3D; with `reseed_every`, of each cell's own, +-0.4).
       reseed_every: run particle count control (`jaxflip.reseed`) every this many steps;
         0 turns it off.
       reseed_min, reseed_max: the band of particles per interior cell kept by reseeding

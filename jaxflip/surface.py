@@ -176,8 +176,8 @@ def volume_correction(
 
     FLIP particles slowly bunch up, and the liquid they mark shrinks (a dam break loses
     ~17 % of its occupied cells in 5 s at 64^2). Where the hat-weighted particle density
-    rho (averaged over `DENSITY_SMOOTHING` passes of `masked_smooth`) is off nominal by
-    more than `volume_slack`, the projection is asked for
+    rho (averaged over `DENSITY_SMOOTHING` passes of `masked_smooth`; the cell's own with
+    `reseed_every`) is off nominal by more than `volume_slack`, the projection is asked for
     div u = strength * (rho - 1 -+ slack) / dt instead of 0: crowded liquid expands, and
     sparse interior liquid contracts (surface cells are legitimately part-full and are only
     ever expanded). Carries no gradient (a discrete, slowly varying correction).
@@ -191,10 +191,15 @@ def volume_correction(
     # so the surface's part-full cells do not read as sparse interior) it stays within
     # 0.95-1.05 there (0.98-1.02 in 3D at 32^3), while liquid packed over many cells still
     # reads as packed.
+    # With reseeding on, the cell's own density is read instead: reseeding tops up holes of
+    # one cell, which the averaged density does not see, so the correction left them to it
+    # and every hole filled added liquid (+14 % occupied volume, +17 % particles in a 2D 64^2
+    # slosh of 10 s; -0.7 % and +0.6 % read per cell).
+    passes = 0 if config.reseed_every else DENSITY_SMOOTHING
     rho = jnp.where(
         interior,
-        masked_smooth(raw, interior, DENSITY_SMOOTHING),
-        masked_smooth(raw, (counts > 0) & ~solid, DENSITY_SMOOTHING),
+        masked_smooth(raw, interior, passes),
+        masked_smooth(raw, (counts > 0) & ~solid, passes),
     )
     slack = config.volume_slack
     excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)

@@ -184,3 +184,26 @@ def test_volume_correction_leaves_seeded_liquid_alone_and_expands_packed_liquid(
     expected = 0.2 * (0.25 - config.volume_slack) / config.dt
     np.testing.assert_allclose(np.median(target[interior]), expected, rtol=0.1)
     assert np.mean(target[interior] > 0.5 * expected) > 0.9
+
+
+@pytest.mark.parametrize("reseed_every", [0, 1])
+def test_volume_correction_reads_a_one_cell_hole_only_with_reseeding(reseed_every):
+    """Reseeding fills holes of one cell, so with it on the correction closes them itself
+    (reading each cell's density); without, the averaged density hardly sees one."""
+    scene = jaxflip.scenes.tank(
+        dim=2, resolution=32, fill_height=0.5, volume_correction=0.2, reseed_every=reseed_every
+    )
+    config, state = scene.config, scene.state
+    cell = np.floor(np.asarray(state.x) / config.dx).astype(int)
+    in_hole = np.flatnonzero((cell[:, 0] == 10) & (cell[:, 1] == 8))
+    alive = np.asarray(state.alive).copy()
+    alive[in_hole[1:]] = False  # one of the cell's 4 particles left: still liquid
+    alive = jnp.asarray(alive)
+    solid = jnp.zeros(config.shape, bool)
+    fluid = surface.mark_fluid(state.x, alive, solid, config)
+    target = np.asarray(surface.volume_correction(state.x, alive, fluid, solid, config.dt, config))
+    excess = target[10, 8] * config.dt / config.volume_correction
+    if reseed_every:
+        assert excess < -0.3  # the hole's own density is ~0.6 of nominal: it contracts
+    else:
+        assert -0.1 < excess <= 0.0
