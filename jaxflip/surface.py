@@ -13,6 +13,8 @@ particles, which is where the free surface needs it.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -150,18 +152,41 @@ def interior_cells(counts: jnp.ndarray, solid: jnp.ndarray) -> jnp.ndarray:
 DENSITY_SMOOTHING = 4
 
 
-def masked_smooth(field: jnp.ndarray, mask: jnp.ndarray, passes: int) -> jnp.ndarray:
-    """[*shape] `passes` of `smooth` over the cells where `mask` holds, normalised by the
-    smoothed mask, so cells outside neither add nor dilute (a normalised convolution).
+def binomial_filter(field: jnp.ndarray, passes: int, first_axis: int = 0) -> jnp.ndarray:
+    """`passes` applications of the [1, 2, 1] / 4 filter along every axis from `first_axis`
+    to the field extended by zeros, as one (2 passes + 1)-tap binomial filter per axis.
 
-    Cells the smoothed mask does not reach keep their own value.
+    Zeros outside suit a normalised convolution (`masked_smooth`: what lies beyond a wall is
+    not liquid, and the filtered mask divides it out). One filter instead of the passes:
+    XLA:CPU ran 4 chained `smooth`s of a 64^3 field in 17 ms, this in 1.5 ms.
     """
-    weight = mask.astype(field.dtype)
-    total, covered = field * weight, weight
-    for _ in range(passes):
-        total, covered = smooth(total), smooth(covered)
-    reached = covered > 0
-    return jnp.where(reached, total / jnp.where(reached, covered, 1.0), field)
+    weights = [math.comb(2 * passes, k) / 4**passes for k in range(2 * passes + 1)]
+    for axis in range(first_axis, field.ndim):
+        pad = [(0, 0)] * field.ndim
+        pad[axis] = (passes, passes)
+        padded = jnp.pad(field, pad)
+        n = field.shape[axis]
+        field = sum(
+            w * lax.slice_in_dim(padded, k, k + n, axis=axis) for k, w in enumerate(weights)
+        )
+    return field
+
+
+def masked_smooth(field: jnp.ndarray, masks, passes: int) -> tuple[jnp.ndarray, ...]:
+    """[*shape] `field` averaged over `binomial_filter(passes)` among the cells where each
+    of `masks` holds, normalised by the filtered mask (a normalised convolution: cells
+    outside a mask neither add nor dilute). One array per mask; cells a filtered mask does
+    not reach keep their own value.
+    """
+    weights = [mask.astype(field.dtype) for mask in masks]
+    stacked = jnp.stack([part for w in weights for part in (field * w, w)])
+    stacked = binomial_filter(stacked, passes, first_axis=1)  # all the masks in one pass
+    out = []
+    for k in range(len(weights)):
+        total, covered = stacked[2 * k], stacked[2 * k + 1]
+        reached = covered > 0
+        out.append(jnp.where(reached, total / jnp.where(reached, covered, 1.0), field))
+    return tuple(out)
 
 
 def volume_correction(
@@ -196,11 +221,8 @@ def volume_correction(
     # and every hole filled added liquid (+14 % occupied volume, +17 % particles in a 2D 64^2
     # slosh of 10 s; -0.7 % and +0.6 % read per cell).
     passes = 0 if config.reseed_every else DENSITY_SMOOTHING
-    rho = jnp.where(
-        interior,
-        masked_smooth(raw, interior, passes),
-        masked_smooth(raw, (counts > 0) & ~solid, passes),
-    )
+    among_interior, among_occupied = masked_smooth(raw, (interior, (counts > 0) & ~solid), passes)
+    rho = jnp.where(interior, among_interior, among_occupied)
     slack = config.volume_slack
     excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)
     excess = jnp.where(interior & (rho < 1.0 - slack), rho - 1.0 + slack, excess)

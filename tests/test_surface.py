@@ -139,19 +139,42 @@ def test_ghost_fluid_tank_at_rest_has_less_spurious_motion_than_binary():
     assert speeds["ghost"] < 0.03 * np.sqrt(9.81 * 0.5)
 
 
+@pytest.mark.parametrize("passes", [0, 1, 3])
+def test_binomial_filter_is_repeated_121_smoothing_of_the_field_extended_by_zeros(passes, rng):
+    field = rng.uniform(size=(12, 11, 10))
+    repeated = np.pad(field, passes)  # extended by zeros, far enough that nothing is cut
+    for _ in range(passes):
+        for axis in range(3):
+            repeated = np.apply_along_axis(np.convolve, axis, repeated, [0.25, 0.5, 0.25], "same")
+    repeated = repeated[tuple(slice(passes, n - passes) for n in repeated.shape)]
+    once = surface.binomial_filter(jnp.asarray(field), passes)
+    np.testing.assert_allclose(once, repeated, rtol=1e-12, atol=1e-15)
+    inner = (slice(passes, -passes or None),) * 3
+    np.testing.assert_allclose(  # away from the edges, the same as `smooth`
+        once[inner], _smoothed(jnp.asarray(field), passes)[inner], rtol=1e-12
+    )
+
+
+def _smoothed(field, passes):
+    for _ in range(passes):
+        field = surface.smooth(field)
+    return field
+
+
 def test_masked_smoothing_averages_over_the_mask_only():
     rng = np.random.default_rng(1)
     mask = np.zeros((10, 9), bool)
     mask[2:8, 1:7] = True
     field = np.where(mask, 1.5, rng.uniform(-50.0, 50.0, mask.shape))
-    out = np.asarray(surface.masked_smooth(jnp.asarray(field), jnp.asarray(mask), 1))
+    (out,) = surface.masked_smooth(jnp.asarray(field), (jnp.asarray(mask),), 1)
+    out = np.asarray(out)
     np.testing.assert_allclose(out[mask], 1.5, rtol=1e-12)  # what lies outside adds nothing
     reached = np.zeros_like(mask)
     reached[1:9, 0:8] = True  # one pass reaches one cell beyond the mask along each axis
     np.testing.assert_allclose(out[reached], 1.5, rtol=1e-12)
     np.testing.assert_array_equal(out[~reached], field[~reached])
     noisy = np.where(mask, 1.0 + 0.2 * rng.standard_normal(mask.shape), 0.0)
-    smoothed = np.asarray(surface.masked_smooth(jnp.asarray(noisy), jnp.asarray(mask), 3))
+    smoothed = np.asarray(surface.masked_smooth(jnp.asarray(noisy), (jnp.asarray(mask),), 3)[0])
     assert abs(smoothed[mask].mean() - noisy[mask].mean()) < 0.05
     assert smoothed[mask].std() < 0.5 * noisy[mask].std()
 
