@@ -99,7 +99,8 @@ class Config:
       surface_smoothing: [1, 2, 1] filter passes over the liquid SDF before it is used.
       particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default).
       volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
-        expand back to the nominal density (`surface.volume_correction`).
+        expand back to the nominal density (`surface.volume_correction`; averaging the
+        density costs +31 % of a 2D 128^2 step, +47 % at 3D 64^3).
       volume_slack: density excess over nominal that is tolerated before correcting (of
         the density averaged over neighbouring cells, whose seeding noise is +-0.05 in 2D
         and +-0.03 in 3D; with `reseed_every`, of each cell's own, +-0.4).
