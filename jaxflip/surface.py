@@ -182,8 +182,7 @@ def masked_smooth(field: jnp.ndarray, masks, passes: int) -> tuple[jnp.ndarray, 
     stacked = jnp.stack([part for w in weights for part in (field * w, w)])
     stacked = binomial_filter(stacked, passes, first_axis=1)  # all the masks in one pass
     out = []
-    for k in range(len(weights)):
-        total, covered = stacked[2 * k], stacked[2 * k + 1]
+    for total, covered in zip(stacked[0::2], stacked[1::2], strict=True):
         reached = covered > 0
         out.append(jnp.where(reached, total / jnp.where(reached, covered, 1.0), field))
     return tuple(out)
@@ -220,9 +219,12 @@ def volume_correction(
     # one cell, which the averaged density does not see, so the correction left them to it
     # and every hole filled added liquid (+14 % occupied volume, +17 % particles in a 2D 64^2
     # slosh of 10 s; -0.7 % and +0.6 % read per cell).
-    passes = 0 if config.reseed_every else DENSITY_SMOOTHING
-    among_interior, among_occupied = masked_smooth(raw, (interior, (counts > 0) & ~solid), passes)
-    rho = jnp.where(interior, among_interior, among_occupied)
+    if config.reseed_every:
+        rho = raw
+    else:
+        occupied = (counts > 0) & ~solid
+        among_interior, among_occupied = masked_smooth(raw, (interior, occupied), DENSITY_SMOOTHING)
+        rho = jnp.where(interior, among_interior, among_occupied)
     slack = config.volume_slack
     excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)
     excess = jnp.where(interior & (rho < 1.0 - slack), rho - 1.0 + slack, excess)
