@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 PRECONDITIONERS = ("jacobi", "multigrid", "none")
 FREE_SURFACES = ("binary", "ghost")
+SURFACE_SDFS = ("averaged", "closest")
 ADVECTION_SCHEMES = ("rk2", "euler", "particle")
 WALL_RESPONSES = ("reflect", "thesis")
 TRANSFERS = ("flip", "apic")
@@ -94,8 +95,14 @@ class Config:
       free_surface: "binary" (p = 0 at air cell centres) or "ghost" (p = 0 on the particle
         surface between cell centres, second order; Gibou / Enright ghost fluid).
       ghost_theta_min: smallest surface fraction theta of the ghost-fluid method (clamp).
-      particle_radius: radius of a particle in the liquid SDF (distance to the closest
-        particle minus the radius), in cells. 0.9 puts every occupied cell's centre inside.
+      surface_sdf: the liquid SDF the ghost-fluid surface is placed on: "averaged" (the
+        default; Zhu & Bridson's distance to the kernel-weighted mean of the particles
+        around each centre, `surface.averaged_sdf`) or "closest" (the thesis' Gas Particle
+        to SDF: distance to the closest particle minus `particle_radius`, which follows
+        each particle's jitter). With either, a cell holding particles whose centre lies
+        outside the SDF is air to the pressure solve.
+      particle_radius: radius of a particle in the "closest" SDF, in cells. 0.9 puts every
+        occupied cell's centre inside.
       surface_smoothing: [1, 2, 1] filter passes over the liquid SDF before it is used.
       particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default).
       volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
@@ -162,6 +169,7 @@ class Config:
     mg_sweeps: int = 2
     free_surface: str = "binary"
     ghost_theta_min: float = 0.05
+    surface_sdf: str = "averaged"
     particle_radius: float = 0.9
     surface_smoothing: int = 0
     particles_per_cell: int = 0
@@ -219,6 +227,7 @@ class Config:
         check_choice("preconditioner", self.preconditioner, PRECONDITIONERS)
         set_field(self, "mg_sweeps", check_int("mg_sweeps", self.mg_sweeps, low=1, high=16))
         check_choice("free_surface", self.free_surface, FREE_SURFACES)
+        check_choice("surface_sdf", self.surface_sdf, SURFACE_SDFS)
         set_field(
             self,
             "surface_smoothing",

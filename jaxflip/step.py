@@ -7,6 +7,7 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
                     (+ optional surface liveliness, off by default)  (Attribute VOP noise, 4.2)
  2. p2g             particles -> MAC faces, hat kernel            (Gas Particle to Field)
  3. mark_fluid      cells holding particles are FLUID, else AIR   (Gas Particle to SDF)
+                    ghost surface: the liquid SDF too, and FLUID also needs phi < 0
  4. extrapolate     N layers of velocity into the air             (Particle to Field extrap.)
  4b. u_old = u      the FLIP reference field                     (Gas Match Field oldvel)
  5. enforce         zero normal velocity on solid faces           (Gas Enforce Boundary)
@@ -81,9 +82,15 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     # Fluid cells depend on positions only, so they are marked first: the liveliness force
     # acts on the particles at the free surface.
     fluid = surface.mark_fluid(x, alive, solid, config)
+    phi = None
+    if config.free_surface == "ghost":
+        phi = surface.liquid_sdf(x, alive, config)
+        # A cell holding particles whose centre lies outside the liquid surface is air: the
+        # ghost-fluid surface then moves with the particles through every position, instead
+        # of sticking at that cell's centre (theta_min) until the surface crosses it.
+        fluid = fluid & (phi < 0)
     if config.colliders and config.collider_faces == "fractional":
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
-    phi = surface.liquid_sdf(x, alive, config) if config.free_surface == "ghost" else None
     v = forces.apply_acceleration(v, acceleration, alive, dt)
     v = forces.apply_surface_liveliness(v, x, alive, fluid, solid, t, params, dt, config)
     u, valid = transfer.p2g(x, v, alive, config, affine if apic else None)

@@ -1,7 +1,9 @@
 """The free surface: which cells hold liquid.
 
 A cell is FLUID when a live particle lies in it and it is not solid; every other non-solid
-cell is AIR (pressure 0). This is the binary free surface of Foster & Fedkiw / Bridson.
+cell is AIR (pressure 0). This is the binary free surface of Foster & Fedkiw / Bridson. With
+the ghost-fluid surface the step also asks that the cell's centre be inside the liquid SDF
+(`liquid_sdf` < 0), so the surface it solves for is the SDF's, between cell centres.
 
 `particle_sdf` is the thesis' Gas Particle to SDF ("closest particle, uniform radius"): at
 each cell centre, the distance to the closest particle minus the particle radius. Each
@@ -9,6 +11,14 @@ particle writes its distance to the 2^d cell centres around it with a scatter-mi
 particle-by-cell distance matrix is formed; centres no particle reaches (farther than a
 cell along some axis) get the cap `far` — the SDF is exact only in the band next to the
 particles, which is where the free surface needs it.
+
+That SDF follows every particle's jitter, and its zero level lies `particle_radius` above
+the top particles, where a cell's centre can be inside it with no particle in the cell. The
+ghost-fluid surface built on it sticks (at theta = 1 or theta_min) over part of every cell
+the surface crosses: a standing wave of about a cell's amplitude lost most of its energy in
+four periods and ran 18 % slow at half that amplitude (64^2). `averaged_sdf`, the default
+(`Config.surface_sdf`), measures the distance to the kernel-weighted mean of the particles
+instead (Zhu & Bridson 2005), whose zero level moves with the liquid through every position.
 """
 
 from __future__ import annotations
@@ -113,7 +123,10 @@ def smooth(field: jnp.ndarray) -> jnp.ndarray:
 def liquid_sdf(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
     """`particle_sdf` followed by `config.surface_smoothing` passes of `smooth` (the
     filter keeps linear fields, so a flat surface stays where it is)."""
-    phi = particle_sdf(x, alive, config)
+    if config.surface_sdf == "averaged":
+        phi = averaged_sdf(x, alive, config)
+    else:
+        phi = particle_sdf(x, alive, config)
     for _ in range(config.surface_smoothing):
         phi = smooth(phi)
     return phi
@@ -229,3 +242,91 @@ def volume_correction(
     excess = jnp.where(rho > 1.0 + slack, rho - 1.0 - slack, 0.0)
     excess = jnp.where(interior & (rho < 1.0 - slack), rho - 1.0 + slack, excess)
     return jnp.where(fluid, config.volume_correction * excess / dt, 0.0)
+
+
+# [1, 2, 1] passes that widen the averaged SDF's kernel from the hat (+-1 cell) to +-3 cells:
+# the first air centre then sees the liquid below wherever the surface lies in the top cell
+# (it can be 1.5 cells down). 1 and 3 passes gave the same standing wave and tank at 64^2.
+SDF_PASSES = 2
+
+
+def _centroid_depth(passes: int) -> float:
+    """Depth [cells] below a flat liquid surface of the liquid's centroid as weighed by the
+    averaged SDF's kernel centred on that surface (the hat spread by `passes` [1, 2, 1]
+    passes, along the normal; the other axes integrate out). As the radius it puts the
+    SDF's zero on the surface of a uniformly filled half-space."""
+    import numpy as np
+
+    taps = [math.comb(2 * passes, k) for k in range(2 * passes + 1)]
+    u = np.linspace(0.0, passes + 1.0, 20001)
+    kernel = sum(t * np.maximum(0.0, 1.0 - np.abs(u - (k - passes))) for k, t in enumerate(taps))
+    return float(np.trapezoid(u * kernel, u) / np.trapezoid(kernel, u))
+
+
+def _mirrored_pass(channels: jnp.ndarray, axis: int, low: float, high: float) -> jnp.ndarray:
+    """One [1, 2, 1] / 4 pass along field axis `axis` of [1 + d, *shape] channels (weight W,
+    first moments M_k = sum w x_k) with the domain walls at `low`, `high` [m] as mirrors:
+    the cell beyond a wall holds the mirror image of the cell inside it, so its moment
+    along `axis` is 2 wall W - M and the others are copied. Liquid against a wall then has
+    its surface where it is, not pulled down by the empty side of the kernel."""
+    n = channels.shape[axis + 1]
+
+    def mirrored(index, wall):
+        cell = lax.slice_in_dim(channels, index, index + 1, axis=axis + 1)
+        return cell.at[1 + axis].set(2.0 * wall * cell[0] - cell[1 + axis])
+
+    padded = jnp.concatenate([mirrored(0, low), channels, mirrored(n - 1, high)], axis=axis + 1)
+    return (
+        0.25 * lax.slice_in_dim(padded, 0, n, axis=axis + 1)
+        + 0.5 * lax.slice_in_dim(padded, 1, n + 1, axis=axis + 1)
+        + 0.25 * lax.slice_in_dim(padded, 2, n + 2, axis=axis + 1)
+    )
+
+
+def averaged_sdf(
+    x: jnp.ndarray, alive: jnp.ndarray, config: Config, far: float | None = None
+) -> jnp.ndarray:
+    """[*shape] liquid signed distance at cell centres [m] from averaged particle positions
+    (Zhu & Bridson 2005): phi(c) = |c - xbar(c)| - rbar, xbar(c) the kernel-weighted mean of
+    the live particles around c.
+
+    The kernel is the hat (P2G's splat at the centres) spread by `SDF_PASSES` [1, 2, 1]
+    passes with the walls as mirrors (+-3 cells); rbar = `_centroid_depth` cells, so a flat
+    surface's zero level lies on it. Averaging ~10^d particles, the surface no longer follows
+    each particle's jitter, which the closest-particle SDF does: a tank at rest stays still
+    and the surface moves with the particles' mean, as a wave needs. Smooth in the
+    positions, so gradients reach every particle near the surface.
+
+    Args:
+      x: [N, d] positions [m]; alive: [N] bool (dead or non-finite particles are ignored).
+      far: value [m] at centres the kernel does not reach (default 2 dx).
+    """
+    with jax.named_scope("averaged_sdf"):
+        far = 2.0 * config.dx if far is None else far
+        dim = config.dim
+        keep = alive & rows.row_all(jnp.isfinite(x))
+        x = jnp.where(keep[:, None], x, jnp.asarray(config.origin, x.dtype))
+        w = keep.astype(x.dtype)[:, None]
+        sums = native.splat(
+            x, jnp.concatenate([w, x * w], axis=1), config, config.shape, (grid.CELL_OFFSET,) * dim
+        )
+        channels = jnp.moveaxis(sums.reshape(*config.shape, dim + 1), -1, 0)
+        for _ in range(SDF_PASSES):
+            for axis in range(dim):
+                low = config.origin[axis]
+                channels = _mirrored_pass(channels, axis, low, low + config.shape[axis] * config.dx)
+        weight = channels[0]
+        # A floor (in particles), not > 0: the kernel's far tails carry rounding-level weight.
+        reached = weight > 1e-6
+        safe = jnp.where(reached, weight, 1.0)
+        d2 = 0.0
+        for k in range(dim):
+            centre = (
+                config.origin[k] + (jnp.arange(config.shape[k], dtype=x.dtype) + 0.5) * config.dx
+            )
+            centre = centre.reshape([-1 if j == k else 1 for j in range(dim)])
+            d2 = d2 + (centre - channels[1 + k] / safe) ** 2
+        positive = d2 > 0
+        distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
+        radius = _centroid_depth(SDF_PASSES) * config.dx
+        return jnp.where(reached, distance - radius, far)

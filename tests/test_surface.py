@@ -230,3 +230,61 @@ def test_volume_correction_reads_a_one_cell_hole_only_with_reseeding(reseed_ever
         assert excess < -0.3  # the hole's own density is ~0.6 of nominal: it contracts
     else:
         assert -0.1 < excess <= 0.0
+
+
+def _zero_levels(scene, shift=0.0):
+    """Per column along y, where the liquid SDF crosses zero [cells], the particles raised
+    by `shift` cells (linear between the centres either side of the first crossing)."""
+    n = scene.config.shape[1]
+    x = scene.state.x.at[:, 1].add(shift * scene.config.dx)
+    phi = np.asarray(surface.liquid_sdf(x, scene.state.alive, scene.config)) / scene.config.dx
+    columns = np.moveaxis(phi, 1, -1).reshape(-1, n)
+    levels = []
+    for column in columns:
+        j = np.flatnonzero((column[:-1] < 0) & (column[1:] >= 0))[0]
+        levels.append(j + 0.5 + column[j] / (column[j] - column[j + 1]))
+    return np.asarray(levels)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("fraction, top", [(0.0, 8.0), (0.3, 8.5), (0.9, 9.0)])
+def test_averaged_sdf_puts_a_flat_surface_where_the_seeded_liquid_ends(dim, fraction, top):
+    """A tank filled to 8 + fraction cells: the 2^d seeding keeps whole sub-cells (half a
+    cell high), so the liquid ends at `top`. The averaged SDF's zero is there in every
+    column, the wall columns included (the walls are mirrors): within 0.08 cells on average
+    (measured 0.002-0.069 below it, the interpolation between centres of a curved phi; the
+    closest-particle SDF's zero is 0.2-0.6 cells above it)."""
+    scene = jaxflip.scenes.tank(
+        dim=dim, resolution=16, fill_height=(8 + fraction) / 16, free_surface="ghost"
+    )
+    levels = _zero_levels(scene)
+    assert abs(levels.mean() - top) < 0.08, levels.mean()
+    assert np.abs(levels - top).max() < 0.15, np.abs(levels - top).max()
+
+
+def test_averaged_sdf_surface_moves_with_the_particles():
+    """Raising the liquid by s cells raises the averaged SDF's zero by s (no dead zone); the
+    closest-particle SDF's zero lags and then jumps (shown, not asserted: its zero rises
+    0.15 cells over the first half cell and 0.42 at once near s = 0.55)."""
+    scene = jaxflip.scenes.tank(dim=2, resolution=16, fill_height=0.5, free_surface="ghost")
+    start = _zero_levels(scene).mean()
+    for shift in np.linspace(0.1, 1.0, 10):
+        risen = _zero_levels(scene, shift).mean() - start
+        assert abs(risen - shift) < 0.05, (shift, risen)
+
+
+def test_averaged_sdf_gradient_matches_central_differences(rng):
+    config = Config(dim=2, shape=(8, 8), dx=0.125, dt=0.01, free_surface="ghost")
+    x = jnp.asarray(rng.uniform(0.1, 0.9, size=(40, 2)) * [1.0, 0.5])
+    alive = jnp.ones(40, bool).at[3].set(False)
+    weights = jnp.asarray(rng.normal(size=(8, 8)))
+
+    def loss(x):
+        return jnp.sum(weights * surface.averaged_sdf(x, alive, config))
+
+    direction = jnp.asarray(rng.normal(size=x.shape))
+    eps = 1e-6
+    numeric = (loss(x + eps * direction) - loss(x - eps * direction)) / (2 * eps)
+    analytic = jnp.vdot(jax.grad(loss)(x), direction)
+    assert abs(float(analytic)) > 1e-3
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-6)
