@@ -644,8 +644,9 @@ def _tank_markdown(r: dict) -> tuple[list, list]:
         f"{box}, {r['seconds']:g} s, for H on a cell boundary (0.5 m) and cutting the top "
         f"row of cells at 0.3 and 0.6 of a cell (the jittered {seeding} seeding keeps the "
         "particles whose sub-cell centre is inside, so both fill the lower half of every top "
-        "cell alike: the binary surface is flat, the ghost one follows the jittered "
-        "particles), with both free surfaces, and with the binary "
+        "cell alike: the binary surface is flat; the ghost one lies on the averaged particle "
+        "SDF, `Config.surface_sdf`, which averages the particles' jitter over ~10^d of them), "
+        "with both free surfaces, and with the binary "
         "one and `volume_correction=0.2` (which keeps a slosh's volume, below). Largest RMS and "
         "largest maximum particle speed over the second half of the run, relative to "
         "sqrt(g H) ≈ 2.2 m/s.",

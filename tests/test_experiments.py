@@ -463,3 +463,17 @@ def test_a_3d_dam_break_check_runs_and_draws_its_plot(tmp_path):
     assert result["dim"] == 3 and run["grid"] == "24x10x4"
     assert np.isfinite(run["mean_abs"]) and run["Z"][-1] > 2.0 > run["Z"][0]
     assert (tmp_path / "validation_dam_break_3d.png").stat().st_size > 0
+
+
+def test_the_ghost_surface_comparison_writes_the_wave_and_cost_tables(tmp_path):
+    import ghost_surface
+
+    out = tmp_path / "ghost_surface.md"
+    argv = ["--resolutions", "16", "--amplitudes", "0.03", "--costs", "2:16", "--out", str(out)]
+    assert ghost_surface.main(argv) == 0
+    text = out.read_text()
+    wave_row = next(line for line in text.splitlines() if line.startswith("| 16^2 |"))
+    cost_row = next(line for line in text.splitlines() if line.startswith("| 2D 16^2 |"))
+    for row in (wave_row, cost_row):
+        numbers = [float(c.strip().rstrip("%")) for c in row.strip("|").split("|")[1:]]
+        assert all(np.isfinite(numbers)), row
