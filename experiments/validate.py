@@ -357,29 +357,36 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
             return {
                 "particles": int(state.n_alive),
                 "cells": analysis.occupied_cells(state.x, state.alive, config),
+                "bulk": analysis.bulk_volume(state.x, state.alive, config),
             }
 
         series, totals = simulate(scene, n_steps, max(1, n_steps // 200), measure)
         cells = np.asarray(series["cells"], float)
         particles = np.asarray(series["particles"], float)
         drift = cells / cells[0] - 1.0
+        bulk = np.asarray(series["bulk"], float) / series["bulk"][0] - 1.0
         run = {
             **totals,
             "options": options,
             "volume_end": float(drift[-1]),
             "volume_min": float(drift.min()),
             "volume_max": float(drift.max()),
+            "bulk_end": float(bulk[-1]),
+            "bulk_min": float(bulk.min()),
+            "bulk_max": float(bulk.max()),
             "particles_end": float(particles[-1] / particles[0] - 1.0),
             "divergence_rel": totals["max_divergence"] / scale,
             "series": {k: list(v) for k, v in series.items()},
         }
         run["volume_pass"] = abs(run["volume_end"]) <= VOLUME_DRIFT
+        run["bulk_pass"] = abs(run["bulk_end"]) <= VOLUME_DRIFT
         run["divergence_pass"] = run["divergence_rel"] <= DIVERGENCE
         if not options.get("reseed_every"):
             run["particles_pass"] = -run["particles_end"] <= PARTICLE_LOSS
         runs[name] = run
         print(
             f"volume {dim}D [{name}]: end {run['volume_end']:+.1%} (min {run['volume_min']:+.1%}), "
+            f"bulk {run['bulk_end']:+.1%}, "
             f"particles {run['particles_end']:+.2%}, div {run['divergence_rel']:.1e} "
             f"({totals['wall_s']:.0f} s)",
             flush=True,
@@ -391,9 +398,11 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
         t = np.asarray(run["series"]["t"])
         c = np.asarray(run["series"]["cells"], float)
         p = np.asarray(run["series"]["particles"], float)
-        axes[0].plot(t, 100 * (c / c[0] - 1), label=name)
+        b = np.asarray(run["series"]["bulk"], float)
+        line = axes[0].plot(t, 100 * (c / c[0] - 1), label=f"{name}, occupied cells")[0]
+        axes[0].plot(t, 100 * (b / b[0] - 1), "--", color=line.get_color(), label=f"{name}, bulk")
         axes[1].plot(t, 100 * (p / p[0] - 1), label=name)
-    for ax, label in zip(axes, ("occupied-cell volume change [%]", "particle count change [%]")):
+    for ax, label in zip(axes, ("volume change [%]", "particle count change [%]")):
         ax.set_xlabel("t [s]")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -678,6 +687,14 @@ def _volume_markdown(r: dict) -> tuple[list, list]:
                 run["volume_pass"],
             )
         )
+        summary.append(
+            (
+                f"bulk volume after {r['seconds']:g} s sloshing [{label}]",
+                f"{run['bulk_end']:+.1%} (range {run['bulk_min']:+.1%} … {run['bulk_max']:+.1%})",
+                f"\\|change\\| ≤ {VOLUME_DRIFT:.0%}",
+                run["bulk_pass"],
+            )
+        )
         if "particles_pass" in run:
             summary.append(
                 (
@@ -703,19 +720,25 @@ def _volume_markdown(r: dict) -> tuple[list, list]:
         "",
         f"`scenes.dam_break(dim={dim}, resolution={r['resolution']})` (column {column}), "
         f"{r['seconds']:g} s of sloshing. Volume: cells holding at least one particle, "
-        "relative to t = 0 (`analysis.occupied_cells`). Divergence: the solver's own "
+        "relative to t = 0 (`analysis.occupied_cells`). Bulk volume: the live particles "
+        "at the density of the liquid's interior cells (`analysis.bulk_volume`: particles × "
+        "dx^d / mean particles per interior cell), relative to t = 0 — it counts spray as "
+        "the liquid it carries and compressed liquid as less, where occupied cells count a "
+        "cell holding one particle as full. Divergence: the solver's own "
         "`stats.divergence` (max over fluid cells of |div u − target|·dx after the "
         "projection), the largest of any step, relative to sqrt(g H) = "
         f"{math.sqrt(G * r['height']):.2f} m/s (H = column height).",
         "",
-        "| run | grid | particles | volume at end | volume min / max | particles at end "
+        "| run | grid | particles | volume at end | volume min / max | bulk volume at end "
+        "| bulk min / max | particles at end "
         "| max div·dx / sqrt(gH) | max CG iterations | max CG residual | run s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, run in r["runs"].items():
         details.append(
             f"| {name} | {run['grid']} | {run['particles']:,} | {run['volume_end']:+.1%} "
             f"| {run['volume_min']:+.1%} / {run['volume_max']:+.1%} "
+            f"| {run['bulk_end']:+.1%} | {run['bulk_min']:+.1%} / {run['bulk_max']:+.1%} "
             f"| {run['particles_end']:+.2%} | {run['divergence_rel']:.1e} "
             f"| {run['max_cg_iterations']} | {run['max_cg_residual']:.1e} "
             f"| {run['wall_s']:.0f} |"
@@ -859,7 +882,8 @@ SECTIONS = (
         lambda r: ["## Volume and divergence over a long sloshing run", ""],
         _volume_markdown,
         f"Thresholds: occupied volume within ±{VOLUME_DRIFT:.0%} of the start at the end of "
-        "the run (a liquid must not visibly shrink); without reseeding no more than "
+        "the run (a liquid must not visibly shrink), and the bulk volume within the same "
+        "band (it must not compress); without reseeding no more than "
         f"{PARTICLE_LOSS:.1%} of the particles lost; divergence ≤ {DIVERGENCE:.0e} × "
         "sqrt(gH), about a hundred times the scale the CG tolerance (1e-6, relative) allows "
         "in float32. With reseeding the particle count changes by design.",

@@ -53,10 +53,43 @@ def fit_damped_oscillation(
 
 def occupied_cells(x, alive, config) -> int:
     """Number of grid cells holding at least one live particle."""
+    return int(np.count_nonzero(cell_counts(x, alive, config)))
+
+
+def cell_counts(x, alive, config) -> np.ndarray:
+    """[*shape] int: live particles in each grid cell (positions clamped into the grid)."""
     x = np.asarray(x, np.float64)[np.asarray(alive, bool)]
     ijk = np.floor((x - np.asarray(config.origin)) / config.dx).astype(np.int64)
     ijk = np.clip(ijk, 0, np.asarray(config.shape) - 1)
-    return int(len(np.unique(np.ravel_multi_index(ijk.T, config.shape)))) if len(x) else 0
+    flat = np.ravel_multi_index(ijk.T, config.shape) if len(x) else np.zeros(0, np.int64)
+    return np.bincount(flat, minlength=int(np.prod(config.shape))).reshape(config.shape)
+
+
+def bulk_density(x, alive, config) -> float:
+    """Mean live particles per cell over the liquid's interior cells: cells holding
+    particles whose every axis neighbour holds particles too (or lies beyond a domain wall).
+    Seeded liquid reads `config.particles_per_cell`; liquid that a FLIP run has let compress
+    reads more. NaN when no cell is interior."""
+    counts = cell_counts(x, alive, config)
+    full = counts > 0
+    interior = full.copy()
+    for axis in range(full.ndim):
+        padded = np.pad(
+            full, [(1, 1) if k == axis else (0, 0) for k in range(full.ndim)], constant_values=True
+        )
+        n = full.shape[axis]
+        interior &= np.take(padded, range(0, n), axis=axis)
+        interior &= np.take(padded, range(2, n + 2), axis=axis)
+    return float(counts[interior].mean()) if interior.any() else float("nan")
+
+
+def bulk_volume(x, alive, config) -> float:
+    """Liquid volume [m^d] at the interior's particle density: live particles times the
+    volume one occupies there, dx^d / `bulk_density`. Spray counts at the density of the
+    liquid it left (unlike `occupied_cells`, which counts a cell holding one particle as
+    full); liquid that has compressed counts as less."""
+    n = int(np.asarray(alive, bool).sum())
+    return n * config.dx**config.dim / bulk_density(x, alive, config)
 
 
 def _live(x, alive) -> np.ndarray:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import jaxflip
 from jaxflip import analysis
 
 
@@ -75,3 +76,37 @@ def test_speeds_and_kinetic_energy_skip_dead_particles():
     alive = np.array([True, True, False])
     np.testing.assert_allclose(analysis.speeds(v, alive), [5.0, 1.0])
     assert analysis.kinetic_energy(v, alive) == pytest.approx(0.5 * (25 + 1) / 2)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_bulk_density_of_seeded_liquid_is_the_particles_per_cell_and_spray_adds_its_share(dim):
+    scene = jaxflip.scenes.dam_break(dim=dim, resolution=16)
+    x, alive, config = np.asarray(scene.state.x), np.asarray(scene.state.alive), scene.config
+    x, alive = x[alive], alive[alive]
+    assert analysis.bulk_density(x, alive, config) == config.particles_per_cell
+    volume = analysis.bulk_volume(x, alive, config)
+    cells = analysis.occupied_cells(x, alive, config)
+    # The particles' nominal volume; occupied cells count the column's cut edge cells, which
+    # the seeding fills by whole half-cell sub-cells, as full.
+    assert volume == pytest.approx(len(x) / config.particles_per_cell * config.dx**dim)
+    assert volume < cells * config.dx**dim
+    # One lone particle in each empty cell of the top row: occupied cells count each as a
+    # full cell, the bulk volume as the 1/ppc of a cell of liquid it carries.
+    free = np.argwhere(analysis.cell_counts(x, alive, config) == 0)
+    free = free[free[:, 1] == config.shape[1] - 1]
+    spray = np.concatenate([x, (free + 0.5) * config.dx])
+    live = np.ones(len(spray), bool)
+    assert analysis.occupied_cells(spray, live, config) == cells + len(free)
+    assert analysis.bulk_volume(spray, live, config) == pytest.approx(
+        volume + len(free) / config.particles_per_cell * config.dx**dim
+    )
+
+
+def test_bulk_density_reads_compressed_liquid_as_denser():
+    scene = jaxflip.scenes.tank(dim=2, resolution=16, fill_height=0.5)
+    x, alive, config = np.asarray(scene.state.x), np.asarray(scene.state.alive), scene.config
+    squeezed = x * [1.0, 0.8]  # the same particles in 80 % of the height
+    assert analysis.bulk_density(squeezed, alive, config) > 1.2 * config.particles_per_cell
+    assert analysis.bulk_volume(squeezed, alive, config) == pytest.approx(
+        0.8 * analysis.bulk_volume(x, alive, config), rel=0.05
+    )

@@ -477,3 +477,15 @@ def test_the_ghost_surface_comparison_writes_the_wave_and_cost_tables(tmp_path):
     for row in (wave_row, cost_row):
         numbers = [float(c.strip().rstrip("%")) for c in row.strip("|").split("|")[1:]]
         assert all(np.isfinite(numbers)), row
+
+
+def test_the_volume_check_reports_occupied_cells_and_bulk_volume(tmp_path):
+    from types import SimpleNamespace
+
+    result = validate.check_volume(12, 0.1, str(tmp_path), dim=2)
+    for run in result["runs"].values():
+        assert run["series"]["bulk"][0] > 0 and np.isfinite(run["bulk_end"])
+        assert run["bulk_pass"] == (abs(run["bulk_end"]) <= validate.VOLUME_DRIFT)
+    text = validate.markdown({"volume": result}, SimpleNamespace(quick=True), 1.0)
+    assert "| bulk volume after 0.1 s sloshing [2D, plain] |" in text
+    assert (tmp_path / "validation_volume.png").stat().st_size > 0
