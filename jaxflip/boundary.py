@@ -20,6 +20,7 @@ whose centre is inside a solid are solid cells, as in the thesis' voxelised coll
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import NamedTuple
 
@@ -126,6 +127,27 @@ def _open_fraction(phi: np.ndarray, spread: np.ndarray) -> np.ndarray:
     flat = spread < 1e-9 * np.maximum(np.abs(phi), 1.0)
     safe = np.where(flat, 1.0, spread)
     return np.where(flat, (phi > 0).astype(np.float64), np.clip(0.5 + phi / safe, 0.0, 1.0))
+
+
+@functools.lru_cache(maxsize=16)
+def open_cell_fraction(config: Config) -> np.ndarray:
+    """[*shape] float64 in [0, 1]: the part of each cell outside every collider (1 without
+    colliders), from `FACE_SAMPLES[dim]`^d sub-cells per cell, each open by the same
+    straight-cut rule as a sub-face (`_open_fraction`). Host array, cached per config."""
+    if not config.colliders:
+        return np.ones(config.shape)
+    k = FACE_SAMPLES[config.dim]
+    h = config.dx / k
+    offsets = (np.arange(k) + 0.5) / k - 0.5
+    centres = grid.cell_centres(config)
+    total = np.zeros(config.shape)
+    # Called while the step is traced: the host evaluation must run now, not be staged.
+    with jax.ensure_compile_time_eval():
+        for sample in itertools.product(offsets, repeat=config.dim):
+            points = centres + np.asarray(sample) * config.dx
+            phi, grad = collider_sdf.evaluate(config.colliders, points, gradient=True)
+            total += _open_fraction(phi, np.abs(grad).sum(axis=-1) * h)
+    return total / k**config.dim
 
 
 def collider_cells(config: Config) -> np.ndarray:

@@ -84,7 +84,8 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     fluid = surface.mark_fluid(x, alive, solid, config)
     phi = None
     if config.free_surface == "ghost":
-        phi = surface.liquid_sdf(x, alive, config)
+        open_fraction = boundary.open_cell_fraction(config) if config.colliders else None
+        phi = surface.liquid_sdf(x, alive, config, open_fraction)
         # A cell holding particles whose centre lies outside the liquid surface is air: the
         # ghost-fluid surface then moves with the particles through every position, instead
         # of sticking at that cell's centre (theta_min) until the surface crosses it.

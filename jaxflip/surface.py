@@ -120,11 +120,12 @@ def smooth(field: jnp.ndarray) -> jnp.ndarray:
     return field
 
 
-def liquid_sdf(x: jnp.ndarray, alive: jnp.ndarray, config: Config) -> jnp.ndarray:
-    """`particle_sdf` followed by `config.surface_smoothing` passes of `smooth` (the
-    filter keeps linear fields, so a flat surface stays where it is)."""
+def liquid_sdf(x: jnp.ndarray, alive: jnp.ndarray, config: Config, open_fraction=None):
+    """[*shape] m: `averaged_sdf` (with the cells' `open_fraction`, if given) or `particle_sdf`, as
+    `config.surface_sdf` says, followed by `config.surface_smoothing` passes of `smooth`
+    (the filter keeps linear fields, so a flat surface stays where it is)."""
     if config.surface_sdf == "averaged":
-        phi = averaged_sdf(x, alive, config)
+        phi = averaged_sdf(x, alive, config, open_fraction)
     else:
         phi = particle_sdf(x, alive, config)
     for _ in range(config.surface_smoothing):
@@ -283,12 +284,39 @@ def _mirrored_pass(channels: jnp.ndarray, axis: int, low: float, high: float) ->
     )
 
 
+def _blurred_centroids(channels: jnp.ndarray, config: Config) -> tuple:
+    """[1 + d, *shape] (weight, first moments) spread by `SDF_PASSES` mirrored passes;
+    returns (weight [*shape], centroid: d arrays [*shape] [m], where the weight reaches)."""
+    for _ in range(SDF_PASSES):
+        for axis in range(config.dim):
+            low = config.origin[axis]
+            channels = _mirrored_pass(channels, axis, low, low + config.shape[axis] * config.dx)
+    weight = channels[0]
+    # A floor (in particles), not > 0: the kernel's far tails carry rounding-level weight.
+    safe = jnp.where(weight > 1e-6, weight, 1.0)
+    return weight, tuple(channels[1 + k] / safe for k in range(config.dim))
+
+
+def _cell_centres(config: Config, dtype) -> tuple:
+    """d arrays broadcastable to [*shape]: the cell centres' coordinates [m]."""
+    centres = []
+    for k in range(config.dim):
+        c = config.origin[k] + (jnp.arange(config.shape[k], dtype=dtype) + 0.5) * config.dx
+        centres.append(c.reshape([-1 if j == k else 1 for j in range(config.dim)]))
+    return tuple(centres)
+
+
 def averaged_sdf(
-    x: jnp.ndarray, alive: jnp.ndarray, config: Config, far: float | None = None
+    x: jnp.ndarray,
+    alive: jnp.ndarray,
+    config: Config,
+    open_fraction=None,
+    far: float | None = None,
 ) -> jnp.ndarray:
     """[*shape] liquid signed distance at cell centres [m] from averaged particle positions
-    (Zhu & Bridson 2005): phi(c) = |c - xbar(c)| - rbar, xbar(c) the kernel-weighted mean of
-    the live particles around c.
+    (Zhu & Bridson 2005): phi(c) = |a(c) - xbar(c)| - rbar, xbar(c) the kernel-weighted mean
+    of the live particles around c and a(c) = c, or with colliders the kernel-weighted mean
+    of the cell centres around c weighed by their open fractions.
 
     The kernel is the hat (P2G's splat at the centres) spread by `SDF_PASSES` [1, 2, 1]
     passes with the walls as mirrors (+-3 cells); rbar = `_centroid_depth` cells, so a flat
@@ -297,8 +325,16 @@ def averaged_sdf(
     and the surface moves with the particles' mean, as a wave needs. Smooth in the
     positions, so gradients reach every particle near the surface.
 
+    A collider is no mirror: next to it the kernel holds no particles on its side, which
+    pulls xbar away from it. Liquid filling the open cells would pull its mean the same way,
+    so phi measures xbar from that mean a(c) instead of from c: along a collider's side the
+    surface stays level (without it, liquid at rest beside a box that pierces the surface
+    moved at 0.3 sqrt(gH); weighing whole cells by whether their centre is open, 0.05-0.09).
+
     Args:
       x: [N, d] positions [m]; alive: [N] bool (dead or non-finite particles are ignored).
+      open_fraction: [*shape] part of each cell outside the colliders
+        (`boundary.open_cell_fraction`), or None (no colliders: a(c) = c exactly).
       far: value [m] at centres the kernel does not reach (default 2 dx).
     """
     with jax.named_scope("averaged_sdf"):
@@ -310,23 +346,18 @@ def averaged_sdf(
         sums = native.splat(
             x, jnp.concatenate([w, x * w], axis=1), config, config.shape, (grid.CELL_OFFSET,) * dim
         )
-        channels = jnp.moveaxis(sums.reshape(*config.shape, dim + 1), -1, 0)
-        for _ in range(SDF_PASSES):
-            for axis in range(dim):
-                low = config.origin[axis]
-                channels = _mirrored_pass(channels, axis, low, low + config.shape[axis] * config.dx)
-        weight = channels[0]
-        # A floor (in particles), not > 0: the kernel's far tails carry rounding-level weight.
-        reached = weight > 1e-6
-        safe = jnp.where(reached, weight, 1.0)
-        d2 = 0.0
-        for k in range(dim):
-            centre = (
-                config.origin[k] + (jnp.arange(config.shape[k], dtype=x.dtype) + 0.5) * config.dx
-            )
-            centre = centre.reshape([-1 if j == k else 1 for j in range(dim)])
-            d2 = d2 + (centre - channels[1 + k] / safe) ** 2
+        weight, mean = _blurred_centroids(
+            jnp.moveaxis(sums.reshape(*config.shape, dim + 1), -1, 0), config
+        )
+        reference = _cell_centres(config, x.dtype)
+        if open_fraction is not None:
+            open_cells = jnp.asarray(open_fraction, x.dtype)
+            moments = [open_cells] + [
+                jnp.broadcast_to(c, open_cells.shape) * open_cells for c in reference
+            ]
+            _, reference = _blurred_centroids(jnp.stack(moments), config)
+        d2 = sum((a - m) ** 2 for a, m in zip(reference, mean, strict=True))
         positive = d2 > 0
         distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
         radius = _centroid_depth(SDF_PASSES) * config.dx
-        return jnp.where(reached, distance - radius, far)
+        return jnp.where(weight > 1e-6, distance - radius, far)

@@ -118,3 +118,21 @@ def _neighbours(mask):
     out[:, 1:] |= mask[:, :-1]
     out[:, :-1] |= mask[:, 1:]
     return out
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_open_cell_fraction_is_the_part_of_each_cell_outside_the_colliders(dim):
+    """A box whose faces cut cells at 0.24 and 0.92 of their width along x, 0.3 along y."""
+    low, high = (2.08, 1.0, 1.0)[:dim], (5.76, 3.3, 3.0)[:dim]
+    box = colliders.Box(tuple(v / 8 for v in low), tuple(v / 8 for v in high))
+    config = Config(dim=dim, shape=(8,) * dim, dx=0.125, dt=0.01, colliders=(box,))
+    open_part = boundary.open_cell_fraction(config)
+    inside = (3, 2, 2)[:dim]
+    assert open_part[inside] == pytest.approx(0.0, abs=1e-9)
+    assert open_part[(0,) * dim] == pytest.approx(1.0)
+    row = (slice(None), 2, 2)[:dim]
+    np.testing.assert_allclose(open_part[row][[2, 5]], [0.08, 0.24], atol=0.01)
+    column = (3, slice(None), 2)[:dim]
+    np.testing.assert_allclose(open_part[column][3], 0.7, atol=0.01)
+    no_colliders = Config(dim=dim, shape=(8,) * dim, dx=0.125, dt=0.01)
+    assert np.all(boundary.open_cell_fraction(no_colliders) == 1.0)

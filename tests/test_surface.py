@@ -288,3 +288,25 @@ def test_averaged_sdf_gradient_matches_central_differences(rng):
     analytic = jnp.vdot(jax.grad(loss)(x), direction)
     assert abs(float(analytic)) > 1e-3
     np.testing.assert_allclose(analytic, numeric, rtol=1e-6)
+
+
+def test_liquid_beside_a_collider_that_pierces_the_ghost_surface_stays_at_rest():
+    """A box standing out of a tank at rest (2D 32^2, 2 s, float64). Measured against the
+    open cells' mean, the averaged SDF keeps the surface level along the box: max speed
+    0.089 sqrt(gH), in the last quarter 0.011 (the particles in the box's 24 %-open cut
+    cells sink about a cell at the start). Measured from the cell centres, the box's side of
+    the kernel (no particles) read the surface low there: 0.18, and 0.14 at the end. (The
+    closest-particle SDF: 0.011 and 0.006.)"""
+    from jaxflip import colliders
+
+    box = colliders.Box((0.31, 0.13), (0.68, 0.8))
+    scene = jaxflip.scenes.tank(
+        dim=2, resolution=32, fill_height=0.47, colliders=(box,), free_surface="ghost"
+    )
+    step = jaxflip.make_step(scene.config)
+    n = round(2.0 / scene.config.dt)
+    _, frames = jaxflip.rollout(step, scene.state, scene.params, n, every=n // 8)
+    speeds = np.where(np.asarray(frames.alive), np.linalg.norm(np.asarray(frames.v), axis=-1), 0)
+    scale = np.sqrt(9.81 * 0.47)
+    assert speeds.max() < 0.12 * scale, speeds.max() / scale
+    assert speeds[-2:].max() < 0.03 * scale, speeds[-2:].max() / scale
