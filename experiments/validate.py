@@ -883,7 +883,7 @@ SECTIONS = (
         _volume_markdown,
         f"Thresholds: occupied volume within ±{VOLUME_DRIFT:.0%} of the start at the end of "
         "the run (a liquid must not visibly shrink), and the bulk volume within the same "
-        "band (it must not compress); without reseeding no more than "
+        "band (the liquid must keep its density); without reseeding no more than "
         f"{PARTICLE_LOSS:.1%} of the particles lost; divergence ≤ {DIVERGENCE:.0e} × "
         "sqrt(gH), about a hundred times the scale the CG tolerance (1e-6, relative) allows "
         "in float32. With reseeding the particle count changes by design.",

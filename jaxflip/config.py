@@ -94,7 +94,9 @@ class Config:
       mg_sweeps: damped-Jacobi sweeps before and after each coarse correction (multigrid).
       free_surface: "binary" (p = 0 at air cell centres) or "ghost" (p = 0 on the particle
         surface between cell centres, second order; Gibou / Enright ghost fluid).
-      ghost_theta_min: smallest surface fraction theta of the ghost-fluid method (clamp).
+      ghost_theta_min: smallest surface fraction theta of the ghost-fluid method (clamp);
+        a cell less than theta_min cells inside the liquid SDF is air, so no surface face
+        needs the clamp, and 1 / theta_min caps theta beyond an air cell's centre.
       surface_sdf: the liquid SDF the ghost-fluid surface is placed on: "averaged" (the
         default; Zhu & Bridson's distance to the kernel-weighted mean of the particles
         around each centre, `surface.averaged_sdf`) or "closest" (the thesis' Gas Particle

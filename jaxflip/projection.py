@@ -169,12 +169,16 @@ def ghost_fluid_scale(
     On a face between a fluid cell and an air cell the surface p = 0 is placed at the
     fraction theta = phi_f / (phi_f - phi_a) of the way from the fluid centre (phi_f < 0 <
     phi_a), clamped to [theta_min, 1]; the flux through the face is then (p_f - 0) / theta.
-    Fluid cells are the cells holding particles, so the level set may disagree with them;
-    the rule stays continuous as particles move: a fluid cell whose centre is already
-    outside the level set (phi_f >= 0) has its surface at the centre (theta_min), and an
-    air cell inside it (phi_a <= 0) has it at the air centre (theta = 1, the binary case).
-    The factor only enlarges the diagonal, so the operator stays symmetric positive
-    definite.
+    The step's fluid cells hold particles and lie inside the level set by more than theta_min
+    cells, so no surface face needs the clamp; an air cell that is still inside the level set
+    (holding particles or not) but nearer its zero than the fluid cell gets the zero of phi's
+    linear extrapolation beyond its centre (theta > 1, at most 1 / theta_min): along a level
+    surface two such cells barely couple, where p = 0 at the air centre would push the liquid
+    sideways. Otherwise the rule stays continuous as particles move: a fluid cell whose
+    centre is outside the level set (phi_f >= 0) has its surface at the centre (theta_min),
+    and an air cell deeper inside than the fluid cell has it at the air centre (theta = 1,
+    the binary case). The factor is positive and only changes the diagonal and the
+    couplings to p = 0, so the operator stays symmetric positive definite.
 
     Args:
       fluid, air: [*shape] bool; phi: [*shape] liquid signed distance at cell centres [m]
@@ -198,11 +202,14 @@ def ghost_fluid_scale(
         surface = fluid_below | (air_lo & fluid_hi)
         phi_f = jnp.where(fluid_below, phi_lo, phi_hi)
         phi_a = jnp.where(fluid_below, phi_hi, phi_lo)
-        crossing = surface & (phi_f < 0) & (phi_a > 0)
+        # The zero of phi's linear extrapolation along the face: between the centres when the
+        # air cell is outside (theta <= 1), beyond it when the air cell is still inside but
+        # nearer the surface (theta > 1: a weaker link, none along a level surface).
+        crossing = surface & (phi_f < 0) & (phi_a > phi_f)
         gap = jnp.where(crossing, phi_f - phi_a, -1.0)  # double where: no 0/0 elsewhere
         theta = jnp.where(crossing, phi_f / gap, 1.0)
         theta = jnp.where(surface & (phi_f >= 0), theta_min, theta)
-        theta = jnp.clip(theta, theta_min, 1.0)
+        theta = jnp.clip(theta, theta_min, 1.0 / theta_min)
         scales.append(1.0 / theta)
     return tuple(scales)
 

@@ -88,8 +88,12 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
         phi = surface.liquid_sdf(x, alive, config, open_fraction)
         # A cell holding particles whose centre lies outside the liquid surface is air: the
         # ghost-fluid surface then moves with the particles through every position, instead
-        # of sticking at that cell's centre (theta_min) until the surface crosses it.
-        fluid = fluid & (phi < 0)
+        # of sticking at that cell's centre (theta_min) until the surface crosses it. So is
+        # one within theta_min cells inside it, whose surface theta would be clamped: its
+        # pressure would then be that of a surface theta_min above it, too high, and push
+        # the liquid sideways where the surface lies at the cell centres (a tank at rest:
+        # start-up 4.4e-2 of sqrt(gH), now 1.3e-2).
+        fluid = fluid & (phi < -config.ghost_theta_min * config.dx)
     if config.colliders and config.collider_faces == "fractional":
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
     v = forces.apply_acceleration(v, acceleration, alive, dt)

@@ -328,8 +328,8 @@ def averaged_sdf(
     A collider is no mirror: next to it the kernel holds no particles on its side, which
     pulls xbar away from it. Liquid filling the open cells would pull its mean the same way,
     so phi measures xbar from that mean a(c) instead of from c: along a collider's side the
-    surface stays level (without it, liquid at rest beside a box that pierces the surface
-    moved at 0.3 sqrt(gH); weighing whole cells by whether their centre is open, 0.05-0.09).
+    surface stays level (liquid at rest beside a box that pierces the surface, 2D 32^2,
+    still moved at 0.14 sqrt(gH) after 1.5 s when phi was measured from c; with a(c) 0.011).
 
     Args:
       x: [N, d] positions [m]; alive: [N] bool (dead or non-finite particles are ignored).

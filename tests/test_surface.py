@@ -310,3 +310,27 @@ def test_liquid_beside_a_collider_that_pierces_the_ghost_surface_stays_at_rest()
     scale = np.sqrt(9.81 * 0.47)
     assert speeds.max() < 0.12 * scale, speeds.max() / scale
     assert speeds[-2:].max() < 0.03 * scale, speeds[-2:].max() / scale
+
+
+def test_ghost_theta_extrapolates_beyond_an_air_cell_still_inside_the_liquid():
+    """A row of two cells, fluid then air. The air cell outside the SDF: theta between the
+    centres; inside it but nearer its zero: theta beyond the air centre, the link weaker;
+    level with the fluid cell: theta capped at 1 / theta_min (hardly any link)."""
+    fluid = jnp.asarray([[True], [False]])
+    air = ~fluid
+    for phi_air, theta in [(0.3, 0.4), (-0.1, 2.0), (-0.195, 20.0), (-0.5, 1.0)]:
+        phi = jnp.asarray([[-0.2], [phi_air]])
+        scale = projection.ghost_fluid_scale(fluid, air, phi, 0.05)[0]
+        np.testing.assert_allclose(scale[1, 0], 1.0 / theta, rtol=1e-12, err_msg=str(phi_air))
+
+
+def test_a_ghost_tank_whose_surface_lies_at_the_cell_centres_starts_at_rest():
+    """Filled to 0.5 m + 0.6 dx, the seeding ends the liquid at the top cells' centres,
+    where noise puts each centre a little inside or outside the SDF. A cell just inside used
+    to be fluid with its surface theta clamped to theta_min, its pressure too high, and the
+    liquid ran sideways at the start: 4.1e-2 sqrt(gH) in the first second here (float64),
+    2.0e-2 now that such a cell is air."""
+    scene = jaxflip.scenes.tank(
+        dim=2, resolution=32, fill_height=0.5 + 0.6 / 32, free_surface="ghost"
+    )
+    assert _max_speed(scene, seconds=1.0) < 0.03 * np.sqrt(9.81 * 0.5)
