@@ -95,14 +95,15 @@ class Config:
       free_surface: "binary" (p = 0 at air cell centres) or "ghost" (p = 0 on the particle
         surface between cell centres, second order; Gibou / Enright ghost fluid).
       ghost_theta_min: smallest surface fraction theta of the ghost-fluid method (clamp);
-        a cell less than theta_min cells inside the liquid SDF is air, so no surface face
-        needs the clamp, and 1 / theta_min caps theta beyond an air cell's centre.
+        with the "averaged" SDF a cell less than theta_min cells inside it is air, so no
+        surface face needs the clamp, and 1 / theta_min caps theta beyond an air centre.
       surface_sdf: the liquid SDF the ghost-fluid surface is placed on: "averaged" (the
         default; Zhu & Bridson's distance to the kernel-weighted mean of the particles
         around each centre, `surface.averaged_sdf`) or "closest" (the thesis' Gas Particle
         to SDF: distance to the closest particle minus `particle_radius`, which follows
-        each particle's jitter). With either, a cell holding particles whose centre lies
-        outside the SDF is air to the pressure solve.
+        each particle's jitter, as the thesis used it). With "averaged" a cell holding
+        particles is fluid only if its centre lies more than `ghost_theta_min` cells inside
+        the SDF.
       particle_radius: radius of a particle in the "closest" SDF, in cells. 0.9 puts every
         occupied cell's centre inside.
       surface_smoothing: [1, 2, 1] filter passes over the liquid SDF before it is used.

@@ -161,7 +161,11 @@ def make_pressure_system(
 
 
 def ghost_fluid_scale(
-    fluid: jnp.ndarray, air: jnp.ndarray, phi: jnp.ndarray, theta_min: float
+    fluid: jnp.ndarray,
+    air: jnp.ndarray,
+    phi: jnp.ndarray,
+    theta_min: float,
+    beyond_air: bool = False,
 ) -> tuple:
     """Per-component face factors 1/theta of the ghost-fluid free surface (Gibou et al. 2002,
     Enright et al. 2003).
@@ -169,16 +173,17 @@ def ghost_fluid_scale(
     On a face between a fluid cell and an air cell the surface p = 0 is placed at the
     fraction theta = phi_f / (phi_f - phi_a) of the way from the fluid centre (phi_f < 0 <
     phi_a), clamped to [theta_min, 1]; the flux through the face is then (p_f - 0) / theta.
-    The step's fluid cells hold particles and lie inside the level set by more than theta_min
-    cells, so no surface face needs the clamp; an air cell that is still inside the level set
-    (holding particles or not) but nearer its zero than the fluid cell gets the zero of phi's
+    With `beyond_air` (the averaged SDF, whose fluid cells lie inside the level set by more
+    than theta_min cells, so no surface face needs the clamp) an air cell that is still
+    inside the level set but nearer its zero than the fluid cell gets the zero of phi's
     linear extrapolation beyond its centre (theta > 1, at most 1 / theta_min): along a level
     surface two such cells barely couple, where p = 0 at the air centre would push the liquid
     sideways. Otherwise the rule stays continuous as particles move: a fluid cell whose
     centre is outside the level set (phi_f >= 0) has its surface at the centre (theta_min),
-    and an air cell deeper inside than the fluid cell has it at the air centre (theta = 1,
-    the binary case). The factor is positive and only changes the diagonal and the
-    couplings to p = 0, so the operator stays symmetric positive definite.
+    and an air cell inside it (without `beyond_air`), or deeper inside than the fluid cell,
+    has it at the air centre (theta = 1, the binary case). The factor is positive and only
+    changes the diagonal and the couplings to p = 0, so the operator stays symmetric
+    positive definite.
 
     Args:
       fluid, air: [*shape] bool; phi: [*shape] liquid signed distance at cell centres [m]
@@ -205,11 +210,11 @@ def ghost_fluid_scale(
         # The zero of phi's linear extrapolation along the face: between the centres when the
         # air cell is outside (theta <= 1), beyond it when the air cell is still inside but
         # nearer the surface (theta > 1: a weaker link, none along a level surface).
-        crossing = surface & (phi_f < 0) & (phi_a > phi_f)
+        crossing = surface & (phi_f < 0) & (phi_a > (phi_f if beyond_air else 0.0))
         gap = jnp.where(crossing, phi_f - phi_a, -1.0)  # double where: no 0/0 elsewhere
         theta = jnp.where(crossing, phi_f / gap, 1.0)
         theta = jnp.where(surface & (phi_f >= 0), theta_min, theta)
-        theta = jnp.clip(theta, theta_min, 1.0 / theta_min)
+        theta = jnp.clip(theta, theta_min, 1.0 / theta_min if beyond_air else 1.0)
         scales.append(1.0 / theta)
     return tuple(scales)
 
@@ -354,7 +359,13 @@ def project(
         if config.free_surface == "ghost":
             if phi is None:
                 raise ValueError("the ghost-fluid free surface needs the liquid SDF phi")
-            scale = ghost_fluid_scale(system.fluid, system.air, phi, config.ghost_theta_min)
+            scale = ghost_fluid_scale(
+                system.fluid,
+                system.air,
+                phi,
+                config.ghost_theta_min,
+                beyond_air=config.surface_sdf == "averaged",
+            )
             system = make_pressure_system(
                 fluid, solid_face, face_weight, air=system.air, ghost_scale=scale
             )

@@ -93,7 +93,10 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
         # pressure would then be that of a surface theta_min above it, too high, and push
         # the liquid sideways where the surface lies at the cell centres (a tank at rest:
         # start-up 4.4e-2 of sqrt(gH), now 1.3e-2).
-        fluid = fluid & (phi < -config.ghost_theta_min * config.dx)
+        # The closest-particle SDF is left as the thesis used it: its zero lies above the
+        # particles and jumps, so asking its cells to be inside only made waves damp more.
+        if config.surface_sdf == "averaged":
+            fluid = fluid & (phi < -config.ghost_theta_min * config.dx)
     if config.colliders and config.collider_faces == "fractional":
         fluid = boundary.wet_cut_cells(fluid, cut, face_weight)
     v = forces.apply_acceleration(v, acceleration, alive, dt)

@@ -318,10 +318,12 @@ def test_ghost_theta_extrapolates_beyond_an_air_cell_still_inside_the_liquid():
     level with the fluid cell: theta capped at 1 / theta_min (hardly any link)."""
     fluid = jnp.asarray([[True], [False]])
     air = ~fluid
-    for phi_air, theta in [(0.3, 0.4), (-0.1, 2.0), (-0.195, 20.0), (-0.5, 1.0)]:
+    cases = [(0.3, 0.4, 0.4), (-0.1, 2.0, 1.0), (-0.195, 20.0, 1.0), (-0.5, 1.0, 1.0)]
+    for phi_air, beyond, thesis in cases:  # theta with beyond_air (averaged SDF), without
         phi = jnp.asarray([[-0.2], [phi_air]])
-        scale = projection.ghost_fluid_scale(fluid, air, phi, 0.05)[0]
-        np.testing.assert_allclose(scale[1, 0], 1.0 / theta, rtol=1e-12, err_msg=str(phi_air))
+        for flag, theta in ((True, beyond), (False, thesis)):
+            scale = projection.ghost_fluid_scale(fluid, air, phi, 0.05, beyond_air=flag)[0]
+            np.testing.assert_allclose(scale[1, 0], 1.0 / theta, rtol=1e-12, err_msg=str(phi_air))
 
 
 def test_a_ghost_tank_whose_surface_lies_at_the_cell_centres_starts_at_rest():
