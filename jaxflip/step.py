@@ -7,7 +7,8 @@ Graphics*, 2nd ed. 2015; thesis ch. 4):
                     (+ optional surface liveliness, off by default)  (Attribute VOP noise, 4.2)
  2. p2g             particles -> MAC faces, hat kernel            (Gas Particle to Field)
  3. mark_fluid      cells holding particles are FLUID, else AIR   (Gas Particle to SDF)
-                    ghost surface: the liquid SDF too, and FLUID also needs phi < 0
+                    ghost surface: the liquid SDF too; with the averaged SDF FLUID
+                    also needs phi < -theta_min dx
  4. extrapolate     N layers of velocity into the air             (Particle to Field extrap.)
  4b. u_old = u      the FLIP reference field                     (Gas Match Field oldvel)
  5. enforce         zero normal velocity on solid faces           (Gas Enforce Boundary)

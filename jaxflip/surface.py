@@ -2,8 +2,9 @@
 
 A cell is FLUID when a live particle lies in it and it is not solid; every other non-solid
 cell is AIR (pressure 0). This is the binary free surface of Foster & Fedkiw / Bridson. With
-the ghost-fluid surface the step also asks that the cell's centre be inside the liquid SDF
-(`liquid_sdf` < 0), so the surface it solves for is the SDF's, between cell centres.
+the ghost-fluid surface on `averaged_sdf` the step also asks that the cell's centre lie more
+than `ghost_theta_min` cells inside the liquid SDF, so the surface it solves for is the SDF's,
+between cell centres.
 
 `particle_sdf` is the thesis' Gas Particle to SDF ("closest particle, uniform radius"): at
 each cell centre, the distance to the closest particle minus the particle radius. Each
