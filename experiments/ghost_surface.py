@@ -47,12 +47,9 @@ def wave(resolution: int, amplitude: float, surface_sdf: str, periods: float = 3
     step = jaxflip.make_step(scene.config)
     n = math.ceil(periods * 2 * math.pi / theory / scene.config.dt)
     _, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=n, every=1)
-    series = [
-        analysis.mode_amplitude(x, alive, length=1.0, depth=0.5)
-        for x, alive in zip(np.asarray(frames.x), np.asarray(frames.alive), strict=True)
-    ]
+    series = analysis.mode_amplitudes(frames.x, frames.alive, length=1.0, depth=0.5)
     fit = analysis.fit_damped_cosine(
-        np.asarray(frames.t), np.asarray(series), omega_range=(0.5 * theory, 1.5 * theory)
+        np.asarray(frames.t), series, omega_range=(0.5 * theory, 1.5 * theory)
     )
     return fit.omega / theory - 1, fit.damping_ratio
 

@@ -1,7 +1,7 @@
 """Measurements on simulation output: oscillation frequency fits, liquid volume, surge
 fronts, wave amplitudes and particle speeds.
 
-Used by the experiments and the tests; numpy only, on host arrays (a `State`'s `x`, `v`,
+Used by the experiments and the tests; numpy, on host arrays (a `State`'s `x`, `v`,
 `alive` work as they are). 2D and 3D, y (axis 1) up.
 
     front = analysis.surge_front(state.x, state.alive, dx=config.dx)
@@ -70,16 +70,10 @@ def bulk_density(x, alive, config) -> float:
     particles whose every axis neighbour holds particles too (or lies beyond a domain wall).
     Seeded liquid reads `config.particles_per_cell`; liquid that a FLIP run has let compress
     reads more. NaN when no cell is interior."""
+    from jaxflip import surface  # the solver's own interior test (jax, on host arrays here)
+
     counts = cell_counts(x, alive, config)
-    full = counts > 0
-    interior = full.copy()
-    for axis in range(full.ndim):
-        padded = np.pad(
-            full, [(1, 1) if k == axis else (0, 0) for k in range(full.ndim)], constant_values=True
-        )
-        n = full.shape[axis]
-        interior &= np.take(padded, range(0, n), axis=axis)
-        interior &= np.take(padded, range(2, n + 2), axis=axis)
+    interior = np.asarray(surface.interior_cells(counts, np.zeros(counts.shape, bool)))
     return float(counts[interior].mean()) if interior.any() else float("nan")
 
 
@@ -159,6 +153,16 @@ def mode_amplitude(x, alive=None, *, length: float, depth: float, mode: int = 1)
         return 0.0
     k = mode * np.pi / length
     return float(2.0 * depth * np.mean(np.cos(k * p[:, 0])))
+
+
+def mode_amplitudes(x, alive, *, length: float, depth: float, mode: int = 1) -> np.ndarray:
+    """[F] `mode_amplitude` of each frame of a rollout's x [F, N, d] and alive [F, N]."""
+    return np.asarray(
+        [
+            mode_amplitude(xf, af, length=length, depth=depth, mode=mode)
+            for xf, af in zip(np.asarray(x), np.asarray(alive), strict=True)
+        ]
+    )
 
 
 def speeds(v, alive=None) -> np.ndarray:

@@ -20,7 +20,6 @@ whose centre is inside a solid are solid cells, as in the thesis' voxelised coll
 
 from __future__ import annotations
 
-import functools
 import itertools
 from typing import NamedTuple
 
@@ -50,12 +49,15 @@ class SolidGeometry(NamedTuple):
         face (fractional faces only). Particles rarely fill their sliver of liquid, so such
         a cell next to a fluid cell counts as fluid (`wet_cut_cells`) instead of opening an
         air pocket (p = 0) inside the liquid that would suck it in.
+      open_fraction: [*shape] float, `open_cell_fraction`, where the ghost-fluid surface on
+        the averaged SDF needs it (colliders present), else None.
     """
 
     solid: np.ndarray
     face_weight: tuple
     solid_face: tuple
     cut: np.ndarray
+    open_fraction: np.ndarray | None = None
 
 
 def solid_faces(solid: np.ndarray | jnp.ndarray, config: Config) -> tuple:
@@ -129,11 +131,10 @@ def _open_fraction(phi: np.ndarray, spread: np.ndarray) -> np.ndarray:
     return np.where(flat, (phi > 0).astype(np.float64), np.clip(0.5 + phi / safe, 0.0, 1.0))
 
 
-@functools.lru_cache(maxsize=16)
 def open_cell_fraction(config: Config) -> np.ndarray:
     """[*shape] float64 in [0, 1]: the part of each cell outside every collider (1 without
     colliders), from `FACE_SAMPLES[dim]`^d sub-cells per cell, each open by the same
-    straight-cut rule as a sub-face (`_open_fraction`). Host array, cached per config."""
+    straight-cut rule as a sub-face (`_open_fraction`). Host array."""
     if not config.colliders:
         return np.ones(config.shape)
     k = FACE_SAMPLES[config.dim]
@@ -141,12 +142,10 @@ def open_cell_fraction(config: Config) -> np.ndarray:
     offsets = (np.arange(k) + 0.5) / k - 0.5
     centres = grid.cell_centres(config)
     total = np.zeros(config.shape)
-    # Called while the step is traced: the host evaluation must run now, not be staged.
-    with jax.ensure_compile_time_eval():
-        for sample in itertools.product(offsets, repeat=config.dim):
-            points = centres + np.asarray(sample) * config.dx
-            phi, grad = collider_sdf.evaluate(config.colliders, points, gradient=True)
-            total += _open_fraction(phi, np.abs(grad).sum(axis=-1) * h)
+    for sample in itertools.product(offsets, repeat=config.dim):
+        points = centres + np.asarray(sample) * config.dx
+        phi, grad = collider_sdf.evaluate(config.colliders, points, gradient=True)
+        total += _open_fraction(phi, np.abs(grad).sum(axis=-1) * h)
     return total / k**config.dim
 
 
@@ -182,8 +181,13 @@ def make_geometry(config: Config, solid: np.ndarray | None = None) -> SolidGeome
         solid = solid | _closed_cells(weights, config)
         cut = collider_cells(config) & ~solid
     weights = tuple(weights)
+    averaged = config.free_surface == "ghost" and config.surface_sdf == "averaged"
     return SolidGeometry(
-        solid=solid, face_weight=weights, solid_face=tuple(w == 0 for w in weights), cut=cut
+        solid=solid,
+        face_weight=weights,
+        solid_face=tuple(w == 0 for w in weights),
+        cut=cut,
+        open_fraction=open_cell_fraction(config) if config.colliders and averaged else None,
     )
 
 

@@ -73,11 +73,11 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
       acceleration: [N, d] m/s^2 from `forces.accelerations` (the colours do not change
       within a step, so it is computed once per step); t, dt: [] s; geometry:
       `boundary.SolidGeometry` as jax arrays (solid cells, face weights, solid face masks,
-      cut cells).
+      cut cells, open cell fractions or None).
 
     Returns: (x, v, affine, alive, stats) with stats a `StepStats` for this substep.
     """
-    solid, face_weight, solid_face, cut = geometry
+    solid, face_weight, solid_face, cut, open_fraction = geometry
     layers = config.extrapolation_layers
     apic = config.transfer == "apic"
     # Fluid cells depend on positions only, so they are marked first: the liveliness force
@@ -85,7 +85,6 @@ def _substep(x, v, affine, alive, acceleration, params: Params, t, dt, config: C
     fluid = surface.mark_fluid(x, alive, solid, config)
     phi = None
     if config.free_surface == "ghost":
-        open_fraction = boundary.open_cell_fraction(config) if config.colliders else None
         phi = surface.liquid_sdf(x, alive, config, open_fraction)
         # A cell holding particles whose centre lies outside the liquid surface is air: the
         # ghost-fluid surface then moves with the particles through every position, instead
@@ -253,6 +252,7 @@ def step_pure(
         tuple(jnp.asarray(w, dtype) for w in solid.face_weight),
         tuple(jnp.asarray(s) for s in solid.solid_face),
         jnp.asarray(solid.cut),
+        None if solid.open_fraction is None else jnp.asarray(solid.open_fraction, dtype),
     )
     solid_cells = geometry[0]
     acceleration = forces.accelerations(state.colour, params, config.transfer_kernels)

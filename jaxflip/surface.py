@@ -24,6 +24,7 @@ instead (Zhu & Bridson 2005), whose zero level moves with the liquid through eve
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -252,6 +253,7 @@ def volume_correction(
 SDF_PASSES = 2
 
 
+@functools.cache
 def _centroid_depth(passes: int) -> float:
     """Depth [cells] below a flat liquid surface of the liquid's centroid as weighed by the
     averaged SDF's kernel centred on that surface (the hat spread by `passes` [1, 2, 1]
@@ -298,15 +300,6 @@ def _blurred_centroids(channels: jnp.ndarray, config: Config) -> tuple:
     return weight, tuple(channels[1 + k] / safe for k in range(config.dim))
 
 
-def _cell_centres(config: Config, dtype) -> tuple:
-    """d arrays broadcastable to [*shape]: the cell centres' coordinates [m]."""
-    centres = []
-    for k in range(config.dim):
-        c = config.origin[k] + (jnp.arange(config.shape[k], dtype=dtype) + 0.5) * config.dx
-        centres.append(c.reshape([-1 if j == k else 1 for j in range(config.dim)]))
-    return tuple(centres)
-
-
 def averaged_sdf(
     x: jnp.ndarray,
     alive: jnp.ndarray,
@@ -350,13 +343,12 @@ def averaged_sdf(
         weight, mean = _blurred_centroids(
             jnp.moveaxis(sums.reshape(*config.shape, dim + 1), -1, 0), config
         )
-        reference = _cell_centres(config, x.dtype)
+        centres = jnp.moveaxis(jnp.asarray(grid.cell_centres(config), x.dtype), -1, 0)
+        reference = tuple(centres)
         if open_fraction is not None:
             open_cells = jnp.asarray(open_fraction, x.dtype)
-            moments = [open_cells] + [
-                jnp.broadcast_to(c, open_cells.shape) * open_cells for c in reference
-            ]
-            _, reference = _blurred_centroids(jnp.stack(moments), config)
+            moments = jnp.concatenate([open_cells[None], centres * open_cells])
+            _, reference = _blurred_centroids(moments, config)
         d2 = sum((a - m) ** 2 for a, m in zip(reference, mean, strict=True))
         positive = d2 > 0
         distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)

@@ -41,12 +41,9 @@ def _wave_fit(surface_sdf):
     theory = jaxflip.scenes.wave_frequency(depth=0.5, mode=1, length=1.0)
     n = round(3 * 2 * np.pi / theory / scene.config.dt)
     _, frames = jaxflip.rollout(step, scene.state, scene.params, n_steps=n, every=1)
-    amplitude = [
-        analysis.mode_amplitude(x, alive, length=1.0, depth=0.5)
-        for x, alive in zip(np.asarray(frames.x), np.asarray(frames.alive), strict=True)
-    ]
+    amplitude = analysis.mode_amplitudes(frames.x, frames.alive, length=1.0, depth=0.5)
     fit = analysis.fit_damped_cosine(
-        np.asarray(frames.t), np.asarray(amplitude), omega_range=(0.5 * theory, 1.5 * theory)
+        np.asarray(frames.t), amplitude, omega_range=(0.5 * theory, 1.5 * theory)
     )
     return fit.omega / theory - 1, fit.damping_ratio
 
