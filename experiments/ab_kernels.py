@@ -39,7 +39,7 @@ import sys
 import tempfile
 import time
 
-from report import DEFAULT_SIZES, HERE, host, write_report
+from report import DEFAULT_SIZES, HERE, add_out_argument, host, write_report
 
 ROOT = pathlib.Path(HERE).parent
 VERSIONS = ("base", "new")
@@ -267,7 +267,7 @@ def main(argv=None) -> int:
     parser.add_argument("--base", default="HEAD", help="git revision of the base kernels")
     parser.add_argument("--sizes", nargs="+", default=list(DEFAULT_SIZES))
     parser.add_argument("--rounds", type=int, default=40)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "ab_kernels.md"))
+    add_out_argument(parser, "ab_kernels.md")
     args = parser.parse_args(argv)
 
     import jax

@@ -36,7 +36,7 @@ import subprocess
 import sys
 import time
 
-from report import bandwidth, host, ready_kernels, timed_rounds
+from report import add_out_argument, bandwidth, host, ready_kernels, timed_rounds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "2:256", "3:32", "3:64")
@@ -220,7 +220,7 @@ def main(argv=None) -> int:
         default=3,
         help="times the --steps steps are also run as one jaxflip.rollout call (0: not)",
     )
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "benchmark.md"))
+    add_out_argument(parser, "benchmark.md")
     parser.add_argument("--json", action="store_true", help="also print and write JSON")
     parser.add_argument(
         "--bandwidth-gib",

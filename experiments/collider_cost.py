@@ -18,6 +18,8 @@ import platform
 import statistics
 import time
 
+from report import add_out_argument
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -26,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--resolution", type=int, default=48, help="cells along x")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "collider_cost.md"))
+    add_out_argument(parser, "collider_cost.md")
     args = parser.parse_args(argv)
 
     import jax

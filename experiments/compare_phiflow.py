@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 
-from report import bandwidth, host, ready_kernels, timed_rounds
+from report import add_out_argument, bandwidth, host, ready_kernels, timed_rounds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_SIZES = ("2:64", "2:128", "3:32", "3:64")
@@ -738,7 +738,7 @@ def main(argv=None, command=None) -> int:
     parser.add_argument("--grad-eps", type=float, default=0.05)
     parser.add_argument("--no-rss", action="store_true", help="skip the child-process RSS runs")
     parser.add_argument("--bandwidth-gib", type=float, default=1.0)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "compare_phiflow.md"))
+    add_out_argument(parser, "compare_phiflow.md")
     parser.add_argument("--rss-case", help=argparse.SUPPRESS)  # internal: SIM:DIM:RES
     args = parser.parse_args(argv)
     if args.rollout_steps < 1:

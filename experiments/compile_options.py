@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-from report import host, write_report
+from report import add_out_argument, host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OPTIONS = {
@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", nargs="+", default=["2:64", "2:128", "3:32", "3:64"])
     parser.add_argument("--gradient-sizes", nargs="*", default=["2:16", "3:8"])
     parser.add_argument("--rounds", type=int, default=20)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "compile_options.md"))
+    add_out_argument(parser, "compile_options.md")
     parser.add_argument("--gradient-child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.gradient_child:

@@ -24,6 +24,8 @@ import statistics
 import sys
 import time
 
+from report import add_out_argument
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SDFS = ("closest", "averaged")
 
@@ -88,7 +90,7 @@ def main(argv=None) -> int:
     parser.add_argument("--resolutions", type=int, nargs="+", help="wave grids (cells across)")
     parser.add_argument("--amplitudes", type=float, nargs="+", default=[0.005, 0.01, 0.02, 0.04])
     parser.add_argument("--costs", nargs="+", help="step-cost cases as DIM:RESOLUTION")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "ghost_surface.md"))
+    add_out_argument(parser, "ghost_surface.md")
     args = parser.parse_args(argv)
     import jax
 

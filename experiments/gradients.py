@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-from report import write_report
+from report import add_out_argument, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, nargs="+", default=[100, 200, 400])
     parser.add_argument("--schemes", nargs="+", default=["none", "step", "sqrt"])
     parser.add_argument("--max-substeps", type=int, nargs="+", default=[1, 8], dest="max_substeps")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "gradients.md"))
+    add_out_argument(parser, "gradients.md")
     parser.add_argument("--case", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.case:

@@ -26,7 +26,7 @@ import statistics
 import sys
 import time
 
-from report import host, write_report
+from report import add_out_argument, host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 MODES = ("back to back", "spin", "sleep", "evict caches", "PhiFlow step")
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", nargs="+", default=["2:64", "2:128", "3:32"])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--no-phiflow", action="store_true", help="leave out the PhiFlow mode")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "idle_gap.md"))
+    add_out_argument(parser, "idle_gap.md")
     args = parser.parse_args(argv)
     results = [
         gap_case(*map(int, s.split(":")), args.rounds, with_phiflow=not args.no_phiflow)

@@ -22,6 +22,8 @@ import statistics
 import tempfile
 import time
 
+from report import add_out_argument
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -98,7 +100,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=["2:64", "3:32"], help="DIM:RESOLUTION")
     parser.add_argument("--frames", type=int, default=30, help="frames to simulate per case")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "pipeline.md"))
+    add_out_argument(parser, "pipeline.md")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as folder:

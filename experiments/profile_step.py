@@ -19,7 +19,7 @@ import statistics
 import sys
 import time
 
-from report import host, write_report
+from report import add_out_argument, host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     parser.add_argument("--preconditioner", nargs="+", default=["jacobi", "multigrid"])
     parser.add_argument("--warm", type=int, default=20, help="dam-break steps before timing")
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "profile.md"))
+    add_out_argument(parser, "profile.md")
     args = parser.parse_args(argv)
     results = []
     for size in args.sizes:

@@ -133,6 +133,36 @@ def host() -> str:
     return f"{described}, {os.cpu_count()} cores"
 
 
+def report_path(default_name: str):
+    """An argparse `type` for a report's `--out`: a file path, or an existing folder (the
+    report then goes into it as `default_name`). Checked when the arguments are parsed, so
+    that a run of many minutes does not end on a path it cannot write: the folder is made if
+    missing and must be writable, and the file must not be a folder."""
+
+    def check(value: str) -> str:
+        path = os.path.abspath(os.path.join(value, default_name) if os.path.isdir(value) else value)
+        folder = os.path.dirname(path)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as error:
+            raise argparse.ArgumentTypeError(f"cannot make the folder {folder}: {error}") from None
+        if os.path.isdir(path) or not os.access(folder, os.W_OK):
+            raise argparse.ArgumentTypeError(f"cannot write the report to {path}")
+        return path
+
+    return check
+
+
+def add_out_argument(parser: argparse.ArgumentParser, default_name: str) -> None:
+    """`--out`: where the report goes (default results/`default_name`; see `report_path`)."""
+    parser.add_argument(
+        "--out",
+        type=report_path(default_name),
+        default=os.path.join(HERE, "results", default_name),
+        help=f"report file, or a folder for {default_name} (default: results/{default_name})",
+    )
+
+
 def write_report(text: str, path: str) -> None:
     """Write `text` to `path` (creating its folder) and print it."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -150,7 +180,7 @@ def kernel_comparison_args(
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--sizes", nargs="+", default=list(sizes))
     parser.add_argument("--rounds", type=int, default=rounds)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", report_name))
+    add_out_argument(parser, report_name)
     args = parser.parse_args(argv)
     from jaxflip import native
 

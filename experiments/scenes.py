@@ -141,6 +141,10 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    command = "python experiments/scenes.py " + " ".join(
+        [f"--dim {args.dim}", f"--resolution {args.resolution}", f"--seconds {args.seconds}"]
+    )
+    suffix = "" if args.dim == 3 else f"_{args.dim}d"
     rows = []
     for name in args.scenes:
         row = run_scene(name, args.dim, args.resolution, args.seconds, args.fps, args.out)
@@ -151,13 +155,10 @@ def main(argv=None) -> int:
             f"{row['closest_to_collider_cells']:+.4f} cells, {row['gif']} {row['gif_kb']:.0f} kB",
             flush=True,
         )
-    command = "python experiments/scenes.py " + " ".join(
-        [f"--dim {args.dim}", f"--resolution {args.resolution}", f"--seconds {args.seconds}"]
-    )
-    suffix = "" if args.dim == 3 else f"_{args.dim}d"
-    write_table(rows, os.path.join(args.out, f"scenes{suffix}.md"), command)
-    with open(os.path.join(args.out, f"scenes{suffix}.json"), "w") as f:
-        json.dump(rows, f, indent=2)
+        # The table so far after every scene: an interrupted run keeps the scenes it ran.
+        write_table(rows, os.path.join(args.out, f"scenes{suffix}.md"), command)
+        with open(os.path.join(args.out, f"scenes{suffix}.json"), "w") as f:
+            json.dump(rows, f, indent=2)
     return 0
 
 

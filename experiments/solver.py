@@ -29,7 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from report import write_report
+from report import add_out_argument, write_report
 
 import jaxflip
 from jaxflip import analysis, boundary, extrapolate, projection, surface, transfer
@@ -266,7 +266,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sections", nargs="+", default=["iterations", "waves", "rest", "volume"])
     parser.add_argument("--quick", action="store_true", help="small sizes only")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "solver.md"))
+    add_out_argument(parser, "solver.md")
     args = parser.parse_args(argv)
     if args.quick:
         sizes = [(2, 64), (2, 128), (3, 32)]

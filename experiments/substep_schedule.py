@@ -14,12 +14,11 @@ Medians and minima of `--rounds` blocks. Writes experiments/results/substep_sche
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
 
-from report import HERE, host, write_report
+from report import add_out_argument, host, write_report
 
 BLOCK = 5  # steps timed one by one per round and schedule
 
@@ -84,7 +83,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=["2:128", "3:64"])
     parser.add_argument("--rounds", type=int, default=12)
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "substep_schedule.md"))
+    add_out_argument(parser, "substep_schedule.md")
     args = parser.parse_args(argv)
     results = {}
     for spec in args.sizes:

@@ -38,7 +38,7 @@ import sys
 import tempfile
 import time
 
-from report import host, write_report
+from report import add_out_argument, host, write_report
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 # An instruction of the compiled HLO: name, result type, and its metadata's op_name.
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
         default=None,
         help="substeps per step at most (1: one fixed substep, as in compare_phiflow.py)",
     )
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "trace.md"))
+    add_out_argument(parser, "trace.md")
     args = parser.parse_args(argv)
     results = []
     for size in args.sizes:

@@ -8,13 +8,16 @@ Checks, each with a pass/fail threshold written into the report:
 
 - dam_break: 2D collapse of a water column a wide and 2a high (a = 2.25 in) in a closed box
   6a long; the surge front Z = x/a against T = t sqrt(2g/a) compared with Martin & Moyce
-  (1952), at two resolutions (three in the full run);
+  (1952), at two resolutions (three in the full run), with the binary and the ghost-fluid
+  free surface;
 - tank: a tank at rest; spurious particle speeds relative to sqrt(g H);
-- volume: a long sloshing dam break, particle count and occupied-cell volume, with and
-  without volume correction + reseeding; the divergence left after projection;
+- volume: a long sloshing dam break, particle count, occupied-cell and bulk volume, with
+  and without volume correction + reseeding, and with the ghost-fluid surface; the
+  divergence left after projection;
 - standing_wave: the frequency of a standing wave against linear theory
   (omega^2 = g k tanh(k h)), binary vs ghost-fluid free surface, FLIP / PIC / APIC, with
-  the fitted damping and the energy left after four periods (FLIP vs PIC energy decay).
+  the fitted damping and the energy left after four periods (FLIP vs PIC energy decay:
+  PIC must damp more than FLIP).
 
 Each check runs in 2D and in 3D (`--dims`, default both): the 3D dam break and standing
 wave are the 2D problems in a box a few cells deep (the column, and the wave, uniform
@@ -22,12 +25,14 @@ across it), so their numbers can be read against the 2D ones; the 3D tank is a c
 the 3D slosh a column in the corner of a cube.
 
 Writes `validation.md`, `validation.json` and `validation_*.png` (`validation_*_3d.png` for
-3D) into `--out` (default experiments/results).
+3D) into `--out` (default experiments/results); the report and the JSON are rewritten after
+every check, so an interrupted run keeps the checks it finished.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -48,7 +53,7 @@ VOLUME_DRIFT = 0.03  # |occupied volume / initial - 1| at the end of the sloshin
 PARTICLE_LOSS = 1e-3  # particles lost without reseeding, fraction
 DIVERGENCE = 1e-4  # max |div u| dx after projection / sqrt(g H)
 FREQUENCY_ERROR = 0.05  # |omega / omega_linear - 1|
-DAMPING_RATIO = 0.01  # fitted zeta = gamma / omega (amplitude loses 6 % per period)
+DAMPING_RATIO = 0.01  # |fitted zeta = gamma / omega| (amplitude changes 6 % per period)
 ENERGY_LEFT = 0.5  # wave energy left after four periods, fraction
 
 
@@ -174,9 +179,15 @@ def simulate(scene, n_steps: int, every: int, measure) -> tuple[dict, dict]:
     return series, totals
 
 
-def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
+# The free surfaces the dam break and the slosh run with: the default (binary) and the
+# ghost-fluid one, which damps waves far less (the standing-wave check).
+SURFACES = ("binary", "ghost")
+
+
+def check_dam_break(sizes, out_dir, dim: int = 2, surfaces=SURFACES) -> dict:
     """Surge front against Martin & Moyce (1952), n^2 = 2 (3D: the same column across a
-    box a/2 deep, `dam_break_box`)."""
+    box a/2 deep, `dam_break_box`), at each of `sizes` cells per column width with each of
+    `surfaces`."""
     import numpy as np
 
     import jaxflip
@@ -188,13 +199,14 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
     t_exp, z_exp = load_martin_moyce("table2")
     t_fig, z_fig = load_martin_moyce("fig3")
     runs = []
-    for cells in sizes:
+    for surface, cells in itertools.product(surfaces, sizes):
         domain_size, column_size = dam_break_box(a, cells, dim)
         scene = jaxflip.scenes.dam_break(
             dim=dim,
             resolution=6 * cells,
             domain_size=domain_size,
             column_size=column_size,
+            free_surface=surface,
         )
         dx = scene.config.dx
         n_steps = math.ceil(t_end / scene.config.dt)
@@ -210,6 +222,7 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
         runs.append(
             {
                 "cells_per_a": cells,
+                "surface": surface,
                 **totals,
                 **errors,
                 "best_shift_T": shift,
@@ -220,7 +233,7 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
             }
         )
         print(
-            f"dam_break {dim}D a/dx={cells}: mean |err| {errors['mean_abs']:.1%}, max "
+            f"dam_break {dim}D a/dx={cells} {surface}: mean |err| {errors['mean_abs']:.1%}, max "
             f"{errors['max_abs']:.1%}, best shift dT={shift:.2f} -> {shifted:.1%} "
             f"({totals['wall_s']:.0f} s)",
             flush=True,
@@ -228,8 +241,14 @@ def check_dam_break(sizes, out_dir, dim: int = 2) -> dict:
     plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
-    for run in runs:
-        ax.plot(run["T"], run["Z"], label=f"jaxflip, a = {run['cells_per_a']} cells")
+    for run in runs:  # a colour per resolution, a line style per surface
+        ax.plot(
+            run["T"],
+            run["Z"],
+            "--" if run["surface"] == "ghost" else "-",
+            color=f"C{list(sizes).index(run['cells_per_a'])}",
+            label=f"jaxflip, a = {run['cells_per_a']} cells, {run['surface']}",
+        )
     ax.plot(t_exp, z_exp, "ko", label="Martin & Moyce 1952, Table 2 (transcribed)")
     ax.plot(t_fig, z_fig, "k^", mfc="none", label="Martin & Moyce 1952, Fig. 3 (digitised)")
     ax.set_xlabel("T = t sqrt(2g/a)")
@@ -338,13 +357,20 @@ def check_tank(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
 
 def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict:
     """A long sloshing dam break (the default column in the corner of a 1 m square or
-    cube): particle count, occupied-cell volume, divergence."""
+    cube): particle count, occupied-cell and bulk volume, divergence; plain, with the volume
+    correction (and reseeding), and with the ghost-fluid surface."""
     import numpy as np
 
     import jaxflip
     from jaxflip import analysis
 
-    variants = ({}, {"volume_correction": 0.2}, {"volume_correction": 0.2, "reseed_every": 1})
+    variants = (
+        {},
+        {"volume_correction": 0.2},
+        {"volume_correction": 0.2, "reseed_every": 1},
+        {"free_surface": "ghost"},
+        {"free_surface": "ghost", "volume_correction": 0.2},
+    )
     runs = {}
     height = 0.6
     scale = math.sqrt(G * height)
@@ -393,7 +419,7 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
         )
     plt = _pyplot()
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.8))
     for name, run in runs.items():
         t = np.asarray(run["series"]["t"])
         c = np.asarray(run["series"]["cells"], float)
@@ -407,9 +433,10 @@ def check_volume(resolution: int, seconds: float, out_dir, dim: int = 2) -> dict
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].axhspan(-100 * VOLUME_DRIFT, 100 * VOLUME_DRIFT, color="g", alpha=0.08)
-    axes[0].legend(fontsize=8)
+    # Below the plots: five runs' labels would cover the curves.
+    fig.legend(*axes[0].get_legend_handles_labels(), fontsize=7, ncol=3, loc="lower center")
     fig.suptitle(f"sloshing dam break, {_grid_name(resolution, dim)}, {seconds:g} s")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.2, 1, 1))
     fig.savefig(os.path.join(out_dir, f"validation_volume{_suffix(dim)}.png"), dpi=120)
     plt.close(fig)
     return {
@@ -499,7 +526,7 @@ def check_standing_wave(
                     "kinetic": series["kinetic"],
                 }
                 run["frequency_pass"] = abs(run["omega_error"]) <= FREQUENCY_ERROR
-                run["damping_pass"] = run["damping_ratio"] <= DAMPING_RATIO
+                run["damping_pass"] = damping_within(run["damping_ratio"])
                 run["energy_pass"] = energy_left >= ENERGY_LEFT
                 runs.append(run)
                 print(
@@ -570,11 +597,17 @@ def _by_dim(results: dict, check: str) -> list[dict]:
     return [results[key] for key in keys if key in results]
 
 
+def _surface(run: dict) -> str:
+    """A dam-break run's free surface (binary in reports from before both were run)."""
+    return run.get("surface", "binary")
+
+
 def _dam_break_markdown(r: dict) -> tuple[list, list]:
     dim = r["dim"]
     summary = [
         (
-            f"dam break front vs Martin & Moyce, {dim}D, a = {run['cells_per_a']} cells",
+            f"dam break front vs Martin & Moyce, {dim}D, a = {run['cells_per_a']} cells, "
+            f"{_surface(run)}",
             f"mean {run['mean_abs']:.1%} (max {run['max_abs']:.1%}, front "
             f"{'ahead' if run['mean_signed'] > 0 else 'behind'})",
             f"mean ≤ {FRONT_MEAN_ERROR:.0%}",
@@ -602,13 +635,13 @@ def _dam_break_markdown(r: dict) -> tuple[list, list]:
         "",
         geometry,
         "",
-        "| a / dx | grid | particles | mean abs. error | max abs. error | mean signed "
-        "| best delay ΔT, error after it | max div·dx / sqrt(g·2a) | run s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| a / dx | free surface | grid | particles | mean abs. error | max abs. error "
+        "| mean signed | best delay ΔT, error after it | max div·dx / sqrt(g·2a) | run s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in r["runs"]:
         details.append(
-            f"| {run['cells_per_a']} | {run['grid']} | {run['particles']:,} "
+            f"| {run['cells_per_a']} | {_surface(run)} | {run['grid']} | {run['particles']:,} "
             f"| {run['mean_abs']:.1%} | {run['max_abs']:.1%} | {run['mean_signed']:+.1%} "
             f"| {run['best_shift_T']:.2f}, {run['shifted_mean_abs']:.1%} "
             f"| {run['max_divergence'] / math.sqrt(G * 2 * r['a']):.1e} "
@@ -617,7 +650,7 @@ def _dam_break_markdown(r: dict) -> tuple[list, list]:
     details += [
         "",
         "| T (experiment) | Z experiment | "
-        + " | ".join(f"Z, a = {run['cells_per_a']} cells" for run in r["runs"])
+        + " | ".join(f"Z, a = {run['cells_per_a']}, {_surface(run)}" for run in r["runs"])
         + " |",
         "|---|---|" + "---|" * len(r["runs"]),
     ]
@@ -755,9 +788,35 @@ def _volume_markdown(r: dict) -> tuple[list, list]:
     return summary, details + [""]
 
 
+def damping_within(zeta: float) -> bool:
+    """Whether a wave's fitted damping ratio is within `DAMPING_RATIO` either way: a wave
+    that grows (zeta < 0) gains energy it cannot have, which is as wrong as losing it."""
+    return abs(zeta) <= DAMPING_RATIO
+
+
+def pic_against_flip(runs: list[dict]) -> list[tuple]:
+    """(surface, grid, zeta PIC, zeta FLIP) for each surface and grid that ran both: PIC
+    replaces the particle velocity by the grid's, so it must damp more than FLIP."""
+    zeta = {(run["surface"], run["grid"], run["transfer"]): run["damping_ratio"] for run in runs}
+    return [
+        (surface, grid, zeta[(surface, grid, "PIC")], zeta[(surface, grid, "FLIP")])
+        for surface, grid, transfer in zeta
+        if transfer == "PIC" and (surface, grid, "FLIP") in zeta
+    ]
+
+
 def _standing_wave_markdown(r: dict) -> tuple[list, list]:
     dim = r["dim"]
     summary = []
+    for surface, grid, zeta_pic, zeta_flip in pic_against_flip(r["runs"]):
+        summary.append(
+            (
+                f"PIC damps more than FLIP [{surface}, {grid}]",
+                f"ζ {zeta_pic:.4f} against {zeta_flip:.4f}",
+                "ζ PIC > ζ FLIP",
+                zeta_pic > zeta_flip,
+            )
+        )
     for run in r["runs"]:
         label = f"{run['transfer']}, {run['surface']}, {run['grid']}"
         summary.append(
@@ -772,8 +831,8 @@ def _standing_wave_markdown(r: dict) -> tuple[list, list]:
             (
                 f"standing-wave damping ratio [{label}]",
                 f"{run['damping_ratio']:.4f}",
-                f"≤ {DAMPING_RATIO}",
-                run["damping_pass"],
+                f"\\|ζ\\| ≤ {DAMPING_RATIO}",
+                damping_within(run["damping_ratio"]),
             )
         )
         if run["surface"] == "ghost":
@@ -893,15 +952,18 @@ SECTIONS = (
         _standing_wave_intro,
         _standing_wave_markdown,
         f"Thresholds: frequency within {FREQUENCY_ERROR:.0%} of linear theory; damping "
-        f"ratio ≤ {DAMPING_RATIO} (the physical damping of a water wave this size is "
-        f"~1e-5: all of it is numerical); at least {ENERGY_LEFT:.0%} of the wave energy left "
-        "after four periods. PIC is expected to fail the damping and energy checks (that is "
-        "what FLIP is for); it is held to the same thresholds.",
+        f"ratio \\|ζ\\| ≤ {DAMPING_RATIO} (the physical damping of a water wave this size is "
+        "~1e-5: all of it is numerical; a wave that grows, ζ < 0, gains energy from nowhere "
+        f"and fails the same way); at least {ENERGY_LEFT:.0%} of the wave energy left after "
+        "four periods; on each surface and grid where both ran, PIC damps more than FLIP "
+        "(it replaces the particles' velocities by the grid's). PIC is expected to fail the "
+        "damping and energy checks (that is what FLIP is for); it is held to the same "
+        "thresholds.",
     ),
 )
 
 
-def markdown(results: dict, args, wall_s: float) -> str:
+def markdown(results: dict, args, wall_s: float, note: str = "") -> str:
     import jax
 
     import jaxflip
@@ -916,6 +978,7 @@ def markdown(results: dict, args, wall_s: float) -> str:
         f"stated: FLIP ratio 0.95, binary free surface, {jaxflip.Config.preconditioner} "
         "PCG (tol 1e-6), adaptive "
         "substeps (CFL 1), 2^d particles per cell, reflecting walls with damping 0.7.",
+        *([note] if note else []),
         "",
         "Each result is stated with its threshold (set in `validate.py`); a failed check "
         "is reported as failed.",
@@ -995,33 +1058,37 @@ FINE_WAVE_VARIANTS = {("FLIP", "binary"), ("FLIP", "ghost"), ("APIC", "ghost")}
 WAVE_VARIANTS_3D = FINE_WAVE_VARIANTS | {("PIC", "ghost")}
 
 
-def run_checks(checks, settings: dict, out_dir) -> dict:
+def run_checks(checks, settings: dict, out_dir, on_result=None) -> dict:
     """Run `checks` in each of `settings["dims"]`; results keyed by check (2D) and by
-    check + "_3d"."""
+    check + "_3d". `on_result(results)`, where given, is called after each check with the
+    results so far (`main` writes the report then, so an interrupted run keeps them)."""
     results: dict = {"settings": settings}
+    runs = {
+        "dam_break": lambda dim, key: check_dam_break(
+            settings[f"dam_break_cells{key}"], out_dir, dim
+        ),
+        "tank": lambda dim, key: check_tank(
+            settings[f"tank_resolution{key}"], settings["tank_seconds"], out_dir, dim
+        ),
+        "volume": lambda dim, key: check_volume(
+            settings[f"volume_resolution{key}"], settings["volume_seconds"], out_dir, dim
+        ),
+        "standing_wave": lambda dim, key: check_standing_wave(
+            settings[f"wave_resolutions{key}"],
+            settings["wave_periods"],
+            out_dir,
+            FINE_WAVE_VARIANTS,
+            dim,
+            None if dim == 2 else WAVE_VARIANTS_3D,
+        ),
+    }
     for dim in settings["dims"]:
         key = _suffix(dim)
-        if "dam_break" in checks:
-            results[f"dam_break{key}"] = check_dam_break(
-                settings[f"dam_break_cells{key}"], out_dir, dim
-            )
-        if "tank" in checks:
-            results[f"tank{key}"] = check_tank(
-                settings[f"tank_resolution{key}"], settings["tank_seconds"], out_dir, dim
-            )
-        if "volume" in checks:
-            results[f"volume{key}"] = check_volume(
-                settings[f"volume_resolution{key}"], settings["volume_seconds"], out_dir, dim
-            )
-        if "standing_wave" in checks:
-            results[f"standing_wave{key}"] = check_standing_wave(
-                settings[f"wave_resolutions{key}"],
-                settings["wave_periods"],
-                out_dir,
-                FINE_WAVE_VARIANTS,
-                dim,
-                None if dim == 2 else WAVE_VARIANTS_3D,
-            )
+        for check in CHECKS:
+            if check in checks:
+                results[f"{check}{key}"] = runs[check](dim, key)
+                if on_result is not None:
+                    on_result(results)
     return results
 
 
@@ -1054,14 +1121,25 @@ def main(argv=None) -> int:
     settings = settings_from(args)
     os.makedirs(args.out, exist_ok=True)
     tick = time.perf_counter()
-    results = run_checks(args.only or CHECKS, settings, args.out)
-    wall = time.perf_counter() - tick
-    text = markdown(results, args, wall)
-    with open(os.path.join(args.out, "validation.md"), "w") as f:
-        f.write(text)
-    with open(os.path.join(args.out, "validation.json"), "w") as f:
-        json.dump(_strip(results), f, indent=2)
-    print(text)
+
+    def write(results, note=""):
+        text = markdown(results, args, time.perf_counter() - tick, note)
+        with open(os.path.join(args.out, "validation.md"), "w") as f:
+            f.write(text)
+        with open(os.path.join(args.out, "validation.json"), "w") as f:
+            json.dump(_strip(results), f, indent=2)
+        return text
+
+    wanted = args.only or CHECKS
+    total = len(wanted) * len(settings["dims"])
+
+    def partial(results):  # the report so far, rewritten after every check
+        done = len(results) - 1
+        if done < total:
+            write(results, f"Partial: {done} of {total} checks' sections so far.")
+
+    results = run_checks(wanted, settings, args.out, partial)
+    print(write(results))
     return 0
 
 

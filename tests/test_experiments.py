@@ -442,11 +442,11 @@ def test_the_validation_report_gives_2d_and_3d_their_own_rows_sections_and_plots
     }
     text = validate.markdown(results, SimpleNamespace(quick=True), 60.0)
     assert "2 of 4 checks pass." in text
-    assert "| dam break front vs Martin & Moyce, 3D, a = 8 cells | mean 12.0%" in text
+    assert "| dam break front vs Martin & Moyce, 3D, a = 8 cells, binary | mean 12.0%" in text
     assert "3D, H = 0.5 m + 0.3 dx, ghost: spurious speed" in text
     for check in ("dam_break", "tank"):
         assert f"(validation_{check}.png)" in text and f"(validation_{check}_3d.png)" in text
-    assert text.count("### 3D") == 2 and "| 8 | 48x20x4 | 1,000 |" in text
+    assert text.count("### 3D") == 2 and "| 8 | binary | 48x20x4 | 1,000 |" in text
     # A 2D-only report has no 3D section, and the JSON form drops no verdict.
     only_2d = validate.markdown({"tank": results["tank"]}, SimpleNamespace(quick=False), 1.0)
     assert "### 3D" not in only_2d and "1 of 1 checks pass." in only_2d
@@ -455,13 +455,52 @@ def test_the_validation_report_gives_2d_and_3d_their_own_rows_sections_and_plots
     assert "Z" not in stripped["dam_break_3d"]["runs"][0]
 
 
+def _wave_run(transfer, surface, zeta):
+    return {
+        "transfer": transfer, "surface": surface, "grid": "64x64", "omega_error": 0.001,
+        "damping_ratio": zeta, "energy_left_4_periods": 1.0, "kinetic_last_over_first": 1.0,
+        "fit_rms": 0.001, "wall_s": 1.0, "frequency_pass": True, "energy_pass": True,
+        "damping_pass": zeta <= validate.DAMPING_RATIO,  # the rule before round 27
+    }  # fmt: skip
+
+
+def test_the_standing_wave_report_fails_a_growing_wave_and_wants_pic_to_damp_more():
+    """A wave that grows (zeta < 0) gains energy from nowhere and fails like one that damps;
+    on a surface and grid where both ran, PIC must damp more than FLIP."""
+    from types import SimpleNamespace
+
+    assert validate.damping_within(0.004) and validate.damping_within(-0.004)
+    assert not validate.damping_within(0.02) and not validate.damping_within(-0.02)
+    runs = [
+        _wave_run("FLIP", "ghost", -0.02),  # grows: fails, although below the threshold
+        _wave_run("PIC", "ghost", 0.0100),  # damps more than FLIP: the ordering passes
+        _wave_run("FLIP", "binary", 0.12),
+        _wave_run("PIC", "binary", 0.11),  # damps less than FLIP: the ordering fails
+        _wave_run("APIC", "ghost", 0.0001),  # no PIC counterpart needed
+    ]
+    assert validate.pic_against_flip(runs) == [
+        ("ghost", "64x64", 0.0100, -0.02),
+        ("binary", "64x64", 0.11, 0.12),
+    ]
+    result = {"dim": 2, "depth": 0.5, "amplitude": 0.02, "omega_linear": 5.3166,
+              "period": 1.182, "periods": 5, "runs": runs}  # fmt: skip
+    text = validate.markdown({"standing_wave": result}, SimpleNamespace(quick=True), 1.0)
+    rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
+    assert rows["standing-wave damping ratio [FLIP, ghost, 64x64]"].endswith("**FAIL** |")
+    assert rows["standing-wave damping ratio [PIC, ghost, 64x64]"].endswith("**pass** |")
+    assert rows["PIC damps more than FLIP [ghost, 64x64]"].endswith("**pass** |")
+    assert rows["PIC damps more than FLIP [binary, 64x64]"].endswith("**FAIL** |")
+    assert "PIC damps more than FLIP [ghost" in text and "\\|ζ\\| ≤ 0.01" in text
+
+
 def test_a_3d_dam_break_check_runs_and_draws_its_plot(tmp_path):
     """The 3D dam break at 4 cells per column width (24 x 10 x 4 cells): the front is found
     and runs out along the floor, the report's row and the _3d plot are written."""
     result = validate.check_dam_break([4], str(tmp_path), dim=3)
-    (run,) = result["runs"]
-    assert result["dim"] == 3 and run["grid"] == "24x10x4"
-    assert np.isfinite(run["mean_abs"]) and run["Z"][-1] > 2.0 > run["Z"][0]
+    assert [run["surface"] for run in result["runs"]] == ["binary", "ghost"]
+    for run in result["runs"]:
+        assert result["dim"] == 3 and run["grid"] == "24x10x4"
+        assert np.isfinite(run["mean_abs"]) and run["Z"][-1] > 2.0 > run["Z"][0]
     assert (tmp_path / "validation_dam_break_3d.png").stat().st_size > 0
 
 
@@ -488,4 +527,50 @@ def test_the_volume_check_reports_occupied_cells_and_bulk_volume(tmp_path):
         assert run["bulk_pass"] == (abs(run["bulk_end"]) <= validate.VOLUME_DRIFT)
     text = validate.markdown({"volume": result}, SimpleNamespace(quick=True), 1.0)
     assert "| bulk volume after 0.1 s sloshing [2D, plain] |" in text
+    assert "| volume after 0.1 s sloshing [2D, free_surface=ghost, volume_correction=0.2] |" in text
     assert (tmp_path / "validation_volume.png").stat().st_size > 0
+
+
+def test_a_report_path_is_checked_before_the_run_and_may_name_a_folder(tmp_path):
+    """`--out` may name a folder (the report goes in under its default name); a path that
+    cannot be written is refused when the arguments are parsed, not after the run."""
+    import argparse
+
+    import report
+
+    parser = argparse.ArgumentParser()
+    report.add_out_argument(parser, "compare_phiflow.md")
+    assert parser.parse_args(["--out", str(tmp_path)]).out == str(tmp_path / "compare_phiflow.md")
+    new_folder = tmp_path / "new" / "table.md"
+    assert parser.parse_args(["--out", str(new_folder)]).out == str(new_folder)
+    assert new_folder.parent.is_dir()
+    assert parser.parse_args([]).out.endswith(os.path.join("results", "compare_phiflow.md"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit):  # a folder cannot be made under a file
+        parser.parse_args(["--out", str(blocker / "table.md")])
+    (tmp_path / "compare_phiflow.md").mkdir(exist_ok=True)
+    with pytest.raises(SystemExit):  # the report's file would be a folder
+        parser.parse_args(["--out", str(tmp_path)])
+
+
+def test_an_interrupted_validation_run_keeps_the_checks_it_finished(tmp_path, monkeypatch):
+    """The report is rewritten after every check: a run stopped during its second check
+    leaves the first one's rows, marked partial, in validation.md and validation.json."""
+
+    def tank(resolution, seconds, out_dir, dim=2):
+        return _tank_result(dim, 1e-3)
+
+    def volume(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(validate, "check_tank", tank)
+    monkeypatch.setattr(validate, "check_volume", volume)
+    with pytest.raises(KeyboardInterrupt):
+        validate.main(
+            ["--quick", "--only", "tank", "volume", "--dims", "2", "--out", str(tmp_path)]
+        )
+    text = (tmp_path / "validation.md").read_text()
+    assert "Partial: 1 of 2 checks' sections so far." in text and "1 of 1 checks pass." in text
+    saved = json.loads((tmp_path / "validation.json").read_text())
+    assert saved["tank"]["runs"][0]["pass"] is True and "volume" not in saved
