@@ -107,7 +107,9 @@ class Config:
       particle_radius: radius of a particle in the "closest" SDF, in cells. 0.9 puts every
         occupied cell's centre inside.
       surface_smoothing: [1, 2, 1] filter passes over the liquid SDF before it is used.
-      particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default).
+      particles_per_cell: particles in a full cell at rest (0 = 2^dim, the seeding default):
+        the density the volume correction and the reseeding hold the liquid to; the scenes
+        set it to the density they seed.
       volume_correction: strength (per step, 0 = off) with which crowded liquid is made to
         expand back to the nominal density (`surface.volume_correction`; averaging the
         density costs +31 % of a 2D 128^2 step, +47 % at 3D 64^3).

@@ -145,7 +145,16 @@ def _build(
     if dt is None:
         dt = default_dt(dx, fall_height, cfl, g_mag)
     dt = check_finite_number("dt", dt, low=0.0, low_open=True)
-    config = Config(dim=dim, shape=shape, dx=dx, dt=dt, **config_opts)
+    # The seeded density is the nominal one that the volume correction and the reseeding
+    # hold the liquid to (`Config.particles_per_cell`), whatever the scene was seeded with.
+    config = Config(
+        dim=dim,
+        shape=shape,
+        dx=dx,
+        dt=dt,
+        particles_per_cell=settings["particles_per_cell"],
+        **config_opts,
+    )
     params = make_params(dim, **param_opts)
     if config.colliders and x.shape[0]:
         # No liquid is seeded inside a solid (nor closer to it than the push-out margin).

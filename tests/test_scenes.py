@@ -73,6 +73,37 @@ def test_particles_per_cell_and_capacity():
     assert not np.any(np.asarray(scene.state.alive)[scene.n_particles :])
 
 
+@pytest.mark.parametrize("name", sorted(jaxflip.scenes.SCENES))
+def test_every_scene_holds_its_liquid_to_the_density_it_was_seeded_with(name):
+    """The seeded particles per cell are the nominal density of the config, which the volume
+    correction and the reseeding hold the liquid to: the config had kept 2^d whatever the
+    scene was seeded with, and at 16 per cell the corrected liquid grew threefold."""
+    for dim, ppc in ((2, 9), (3, 27)):
+        scene = jaxflip.scenes.SCENES[name](dim=dim, resolution=16, particles_per_cell=ppc)
+        assert scene.config.particles_per_cell == ppc
+        assert scene.config.reseed_min == (ppc + 1) // 2 and scene.config.reseed_max == 2 * ppc
+    assert jaxflip.scenes.SCENES[name](dim=2, resolution=16).config.particles_per_cell == 4
+
+
+def test_the_volume_correction_keeps_a_densely_seeded_slosh_at_its_density():
+    """16 particles per cell in 2D, corrected: the bulk volume stays within a few per cent
+    over 1.5 s (with the config at the default 4 per cell it had ended at +297 %)."""
+    import math
+
+    from jaxflip import analysis
+
+    scene = jaxflip.scenes.dam_break(
+        dim=2, resolution=32, particles_per_cell=16, volume_correction=0.2
+    )
+    step = jaxflip.make_step(scene.config)
+    n_steps = math.ceil(1.5 / scene.config.dt)
+    state = scene.state
+    start = float(analysis.bulk_volume(state.x, state.alive, scene.config))
+    state, _ = jaxflip.rollout(step, state, scene.params, n_steps=n_steps, every=n_steps)
+    end = float(analysis.bulk_volume(state.x, state.alive, scene.config))
+    assert abs(end / start - 1) < 0.05
+
+
 def test_foam_layer_is_the_top_of_the_column():
     scene = jaxflip.scenes.dam_break(dim=2, resolution=20)
     foam = np.asarray(scene.state.colour)[:, 0] >= FOAM_RED_THRESHOLD
