@@ -574,3 +574,16 @@ def test_an_interrupted_validation_run_keeps_the_checks_it_finished(tmp_path, mo
     assert "Partial: 1 of 2 checks' sections so far." in text and "1 of 1 checks pass." in text
     saved = json.loads((tmp_path / "validation.json").read_text())
     assert saved["tank"]["runs"][0]["pass"] is True and "volume" not in saved
+
+
+def test_the_volume_drift_experiment_writes_its_two_tables(tmp_path):
+    import volume_drift
+
+    out = tmp_path / "volume_drift.md"
+    argv = ["--dims", "2", "--resolution-2d", "16", "--seconds", "0.1", "--densities-2d", "4"]
+    assert volume_drift.main([*argv, "--out", str(out)]) == 0
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| ") and "%" in line]
+    assert len(rows) == len(volume_drift.TRANSFERS) + len(volume_drift.SCHEMES)
+    for row in rows:
+        bulk, cells = (float(c.strip().rstrip("%")) for c in row.strip("|").split("|")[3:5])
+        assert np.isfinite(bulk) and np.isfinite(cells) and abs(bulk) < 100, row
