@@ -77,7 +77,7 @@ def test_particles_per_cell_and_capacity():
 def test_every_scene_holds_its_liquid_to_the_density_it_was_seeded_with(name):
     """The seeded particles per cell are the nominal density of the config, which the volume
     correction and the reseeding hold the liquid to: the config had kept 2^d whatever the
-    scene was seeded with, and at 16 per cell the corrected liquid grew threefold."""
+    scene was seeded with, and at 16 per cell the corrected liquid grew fourfold."""
     for dim, ppc in ((2, 9), (3, 27)):
         scene = jaxflip.scenes.SCENES[name](dim=dim, resolution=16, particles_per_cell=ppc)
         assert scene.config.particles_per_cell == ppc
