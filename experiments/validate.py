@@ -597,17 +597,12 @@ def _by_dim(results: dict, check: str) -> list[dict]:
     return [results[key] for key in keys if key in results]
 
 
-def _surface(run: dict) -> str:
-    """A dam-break run's free surface (binary in reports from before both were run)."""
-    return run.get("surface", "binary")
-
-
 def _dam_break_markdown(r: dict) -> tuple[list, list]:
     dim = r["dim"]
     summary = [
         (
             f"dam break front vs Martin & Moyce, {dim}D, a = {run['cells_per_a']} cells, "
-            f"{_surface(run)}",
+            f"{run['surface']}",
             f"mean {run['mean_abs']:.1%} (max {run['max_abs']:.1%}, front "
             f"{'ahead' if run['mean_signed'] > 0 else 'behind'})",
             f"mean ≤ {FRONT_MEAN_ERROR:.0%}",
@@ -641,7 +636,7 @@ def _dam_break_markdown(r: dict) -> tuple[list, list]:
     ]
     for run in r["runs"]:
         details.append(
-            f"| {run['cells_per_a']} | {_surface(run)} | {run['grid']} | {run['particles']:,} "
+            f"| {run['cells_per_a']} | {run['surface']} | {run['grid']} | {run['particles']:,} "
             f"| {run['mean_abs']:.1%} | {run['max_abs']:.1%} | {run['mean_signed']:+.1%} "
             f"| {run['best_shift_T']:.2f}, {run['shifted_mean_abs']:.1%} "
             f"| {run['max_divergence'] / math.sqrt(G * 2 * r['a']):.1e} "
@@ -650,7 +645,7 @@ def _dam_break_markdown(r: dict) -> tuple[list, list]:
     details += [
         "",
         "| T (experiment) | Z experiment | "
-        + " | ".join(f"Z, a = {run['cells_per_a']}, {_surface(run)}" for run in r["runs"])
+        + " | ".join(f"Z, a = {run['cells_per_a']}, {run['surface']}" for run in r["runs"])
         + " |",
         "|---|---|" + "---|" * len(r["runs"]),
     ]

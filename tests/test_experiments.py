@@ -413,7 +413,8 @@ def test_the_validation_settings_are_the_given_sizes_else_quick_or_full_defaults
 def _dam_break_result(dim, mean_abs):
     t_exp, z_exp = validate.load_martin_moyce()
     run = {
-        "cells_per_a": 8, "grid": "48x20" if dim == 2 else "48x20x4", "particles": 1000,
+        "cells_per_a": 8, "surface": "binary", "grid": "48x20" if dim == 2 else "48x20x4",
+        "particles": 1000,
         "mean_abs": mean_abs, "max_abs": 2 * mean_abs, "mean_signed": mean_abs,
         "best_shift_T": 0.2, "shifted_mean_abs": 0.02, "max_divergence": 1e-6,
         "wall_s": 1.0, "z_at_exp": list(z_exp), "pass": mean_abs <= validate.FRONT_MEAN_ERROR,
